@@ -1,0 +1,386 @@
+"""The `Level` type: an I-PHYRE game configuration, its validation, JSON form and stable hash.
+
+A level is exactly I-PHYRE's config dict::
+
+    {"block":   [[[x1, y1], [x2, y2]], ...],      # capsules of radius 10
+     "ball":    [[x, y, r], ...],
+     "eli":     [0/1 per block, then per ball],   # 1: the block can be clicked away
+     "dynamic": [0/1 per block, then per ball],   # 1: the object moves (balls always do)
+     "joint":   [[i, j], ...],                    # optional pin joints, indices over blocks+balls
+     "spring":  [[i, j], ...]}                    # optional damped springs
+
+`Level.from_dict` also accepts the per-block form of the thesis' generator prompt
+(Appendix A), ``{"block": [[[[x1, y1], [x2, y2]], eli], ...], "ball": [[x, y, r]]}``, and
+normalises it (blocks static, balls dynamic and not eliminable).
+
+Construction never validates; call `validate()` (a list of `LevelProblem`) or
+`check()` (raises `InvalidLevel` naming every problem).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from vsfl.constants import MAX_ELIMINABLE, MAX_OBJECTS, WORLD_SIZE
+
+Point = tuple[float, float]
+Block = tuple[Point, Point]
+Ball = tuple[float, float, float]
+Pair = tuple[int, int]
+
+CANONICAL_DECIMALS = 2
+"""Coordinates are rounded to this many decimals (0.01 px) in the canonical form."""
+
+
+class LevelFormatError(ValueError):
+    """The input cannot be read as a level at all (wrong types or structure).
+
+    The message is one line that names the offending field.
+    """
+
+
+@dataclasses.dataclass(frozen=True)
+class LevelProblem:
+    """One reason a well-formed level is not valid: the field path and what is wrong."""
+
+    field: str
+    message: str
+
+    def __str__(self) -> str:
+        return f"{self.field}: {self.message}"
+
+
+class InvalidLevel(ValueError):
+    """A level failed validation; `problems` lists every reason."""
+
+    def __init__(self, problems: Sequence[LevelProblem], source: str | None = None):
+        self.problems = list(problems)
+        self.source = source
+        prefix = f"{source}: " if source else ""
+        super().__init__(prefix + "; ".join(str(p) for p in self.problems))
+
+
+def _number(value: Any, field: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise LevelFormatError(f"{field}: expected a number, got {type(value).__name__} {value!r}")
+    return float(value)
+
+
+def _flag(value: Any, field: str) -> int:
+    if isinstance(value, bool):
+        return int(value)
+    if isinstance(value, (int, float)) and float(value) in (0.0, 1.0):
+        return int(value)
+    if isinstance(value, (int, float)) and math.isfinite(value) and float(value).is_integer():
+        return int(value)  # kept as read so that validation can name the bad value
+    raise LevelFormatError(f"{field}: expected 0 or 1, got {type(value).__name__} {value!r}")
+
+
+def _sequence(value: Any, field: str, length: int | None = None) -> Sequence[Any]:
+    if isinstance(value, (str, bytes)) or not isinstance(value, Sequence):
+        raise LevelFormatError(f"{field}: expected a list, got {type(value).__name__}")
+    if length is not None and len(value) != length:
+        raise LevelFormatError(f"{field}: expected {length} entries, got {len(value)}")
+    return value
+
+
+def _point(value: Any, field: str) -> Point:
+    seq = _sequence(value, field, 2)
+    return (_number(seq[0], f"{field}[0]"), _number(seq[1], f"{field}[1]"))
+
+
+def _pairs(value: Any, field: str) -> tuple[Pair, ...]:
+    pairs = []
+    for i, pair in enumerate(_sequence(value, field)):
+        seq = _sequence(pair, f"{field}[{i}]", 2)
+        ints = []
+        for j, idx in enumerate(seq):
+            number = _number(idx, f"{field}[{i}][{j}]")
+            if not number.is_integer():
+                raise LevelFormatError(f"{field}[{i}][{j}]: expected an integer index, got {idx!r}")
+            ints.append(int(number))
+        pairs.append((ints[0], ints[1]))
+    return tuple(pairs)
+
+
+@dataclasses.dataclass(frozen=True)
+class Level:
+    """An immutable I-PHYRE level. Indices of `eli`, `dynamic`, joints and springs run over
+    blocks first, then balls."""
+
+    blocks: tuple[Block, ...]
+    balls: tuple[Ball, ...]
+    eli: tuple[int, ...]
+    dynamic: tuple[int, ...]
+    joints: tuple[Pair, ...] = ()
+    springs: tuple[Pair, ...] = ()
+
+    # ----------------------------------------------------------------------------- reading
+    @classmethod
+    def from_dict(cls, config: Mapping[str, Any]) -> Level:
+        """Read an I-PHYRE config dict or the thesis' per-block form.
+
+        Raises `LevelFormatError` (one line naming the field) when the structure is unreadable.
+        Values are not validated here.
+        """
+        if not isinstance(config, Mapping):
+            raise LevelFormatError(f"level: expected a JSON object, got {type(config).__name__}")
+        for key in ("block", "ball"):
+            if key not in config:
+                raise LevelFormatError(f"{key}: missing (a level needs 'block' and 'ball')")
+        unknown = set(config) - {"block", "ball", "eli", "dynamic", "joint", "spring", "name"}
+        if unknown:
+            raise LevelFormatError(f"{sorted(unknown)[0]}: unknown field")
+        raw_blocks = _sequence(config["block"], "block")
+        blocks: list[Block] = []
+        per_block_eli: list[int] = []
+        per_block_form = None
+        for i, entry in enumerate(raw_blocks):
+            field = f"block[{i}]"
+            entry = _sequence(entry, field, 2)
+            is_per_block = isinstance(entry[0], Sequence) and len(entry[0]) == 2 and all(
+                isinstance(p, Sequence) and not isinstance(p, str) for p in entry[0]
+            )
+            if per_block_form is None:
+                per_block_form = is_per_block
+            elif per_block_form != is_per_block:
+                raise LevelFormatError(f"{field}: mixes the per-block form with plain end points")
+            if is_per_block:
+                a, b = _sequence(entry[0], f"{field}[0]", 2)
+                blocks.append((_point(a, f"{field}[0][0]"), _point(b, f"{field}[0][1]")))
+                per_block_eli.append(_flag(entry[1], f"{field}[1]"))
+            else:
+                blocks.append((_point(entry[0], f"{field}[0]"), _point(entry[1], f"{field}[1]")))
+        balls: list[Ball] = []
+        for i, entry in enumerate(_sequence(config["ball"], "ball")):
+            seq = _sequence(entry, f"ball[{i}]", 3)
+            balls.append(tuple(_number(v, f"ball[{i}][{j}]") for j, v in enumerate(seq)))  # type: ignore[misc]
+        if per_block_form:
+            if "eli" in config and config["eli"] is not None:
+                raise LevelFormatError("eli: the per-block form carries eli inside each block")
+            eli = per_block_eli + [0] * len(balls)
+            dynamic = [0] * len(blocks) + [1] * len(balls)
+            if "dynamic" in config:
+                dynamic = [_flag(v, f"dynamic[{i}]") for i, v in enumerate(_sequence(config["dynamic"], "dynamic"))]
+        else:
+            if "eli" not in config:
+                raise LevelFormatError("eli: missing (one 0/1 per block, then per ball)")
+            eli = [_flag(v, f"eli[{i}]") for i, v in enumerate(_sequence(config["eli"], "eli"))]
+            if "dynamic" in config:
+                dynamic = [_flag(v, f"dynamic[{i}]") for i, v in enumerate(_sequence(config["dynamic"], "dynamic"))]
+            else:
+                dynamic = [0] * len(blocks) + [1] * len(balls)
+        joints = _pairs(config.get("joint", []) or [], "joint")
+        springs = _pairs(config.get("spring", []) or [], "spring")
+        return cls(tuple(blocks), tuple(balls), tuple(eli), tuple(dynamic), joints, springs)
+
+    @classmethod
+    def from_json(cls, text: str) -> Level:
+        """Parse JSON text; a syntax error becomes a one-line `LevelFormatError`."""
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise LevelFormatError(f"json: {exc.msg} at line {exc.lineno} column {exc.colno}") from None
+        return cls.from_dict(data)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Level:
+        """Read a level file. A missing file raises FileNotFoundError with a one-line message."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such level file")
+        return cls.from_json(path.read_text())
+
+    # ----------------------------------------------------------------------------- writing
+    def to_dict(self) -> dict[str, Any]:
+        """The I-PHYRE config dict (joint/spring keys only when present)."""
+        out: dict[str, Any] = {
+            "block": [[list(a), list(b)] for a, b in self.blocks],
+            "ball": [list(b) for b in self.balls],
+            "eli": list(self.eli),
+            "dynamic": list(self.dynamic),
+        }
+        if self.joints:
+            out["joint"] = [list(p) for p in self.joints]
+        if self.springs:
+            out["spring"] = [list(p) for p in self.springs]
+        return out
+
+    def to_per_block_dict(self) -> dict[str, Any]:
+        """The thesis prompt's form: ``{"block": [[[a, b], eli], ...], "ball": [[x, y, r]]}``."""
+        return {
+            "block": [[[list(a), list(b)], self.eli[i]] for i, (a, b) in enumerate(self.blocks)],
+            "ball": [list(b) for b in self.balls],
+        }
+
+    def to_json(self, indent: int | None = None) -> str:
+        return json.dumps(self.to_dict(), indent=indent)
+
+    def save(self, path: str | Path) -> None:
+        Path(path).write_text(self.to_json(indent=2) + "\n")
+
+    # ----------------------------------------------------------------------------- queries
+    @property
+    def num_blocks(self) -> int:
+        return len(self.blocks)
+
+    @property
+    def num_objects(self) -> int:
+        return len(self.blocks) + len(self.balls)
+
+    @property
+    def eliminable_blocks(self) -> tuple[int, ...]:
+        """Indices (into `blocks`) of the eliminable blocks, in config order: action k clicks
+        the centre of the k-th of them (k = 1..)."""
+        return tuple(i for i in range(self.num_blocks) if self.eli[i] == 1)
+
+    def block_centre(self, index: int) -> Point:
+        (x1, y1), (x2, y2) = self.blocks[index]
+        return ((x1 + x2) / 2.0, (y1 + y2) / 2.0)
+
+    def replace(self, **changes: Any) -> Level:
+        return dataclasses.replace(self, **changes)
+
+    # ----------------------------------------------------------------------------- validity
+    def validate(self) -> list[LevelProblem]:
+        """Every problem that makes this level invalid; empty when it is valid."""
+        problems: list[LevelProblem] = []
+        add = lambda field, message: problems.append(LevelProblem(field, message))  # noqa: E731
+        n_blocks, n_balls, n_objects = len(self.blocks), len(self.balls), self.num_objects
+        if n_balls == 0:
+            add("ball", "a level needs at least one ball")
+        if n_objects > MAX_OBJECTS:
+            add("block", f"{n_objects} objects (blocks + balls); at most {MAX_OBJECTS} are allowed")
+
+        def check_coordinate(value: float, field: str) -> None:
+            if not math.isfinite(value):
+                add(field, f"{value} is not a finite number")
+            elif not 0.0 <= value <= WORLD_SIZE:
+                add(field, f"{value:g} is outside the world [0, {WORLD_SIZE:g}]")
+
+        for i, (a, b) in enumerate(self.blocks):
+            for e, point in enumerate((a, b)):
+                for c, value in enumerate(point):
+                    check_coordinate(value, f"block[{i}][{e}][{c}]")
+            if all(math.isfinite(v) for v in (*a, *b)) and a == b:
+                add(f"block[{i}]", "both end points are the same (zero length)")
+        for i, (x, y, r) in enumerate(self.balls):
+            check_coordinate(x, f"ball[{i}][0]")
+            check_coordinate(y, f"ball[{i}][1]")
+            if not math.isfinite(r):
+                add(f"ball[{i}][2]", f"radius {r} is not a finite number")
+            elif r <= 0:
+                add(f"ball[{i}][2]", f"radius must be > 0, got {r:g}")
+            elif r > WORLD_SIZE / 2:
+                add(f"ball[{i}][2]", f"radius {r:g} is larger than half the world")
+        for name, flags in (("eli", self.eli), ("dynamic", self.dynamic)):
+            if len(flags) != n_objects:
+                add(name, f"has {len(flags)} entries; expected {n_objects} (one per block, then per ball)")
+            for i, value in enumerate(flags):
+                if value not in (0, 1):
+                    add(f"{name}[{i}]", f"must be 0 or 1, got {value}")
+        if len(self.eli) == n_objects and len(self.dynamic) == n_objects:
+            for i in range(n_objects):
+                if self.eli[i] != 1:
+                    continue
+                if i >= n_blocks:
+                    add(f"eli[{i}]", f"ball {i - n_blocks} cannot be eliminable (only static blocks can)")
+                elif self.dynamic[i] == 1:
+                    add(f"eli[{i}]", f"block {i} is dynamic; only static blocks can be eliminable")
+            for i in range(n_blocks, n_objects):
+                if self.dynamic[i] != 1:
+                    add(f"dynamic[{i}]", f"ball {i - n_blocks} must be dynamic (balls always move)")
+            n_eli = sum(1 for v in self.eli[:n_blocks] if v == 1)
+            if n_eli > MAX_ELIMINABLE:
+                add("eli", f"{n_eli} eliminable blocks; at most {MAX_ELIMINABLE} are allowed")
+        for name, pairs in (("joint", self.joints), ("spring", self.springs)):
+            for i, (p, q) in enumerate(pairs):
+                for j, idx in enumerate((p, q)):
+                    if not 0 <= idx < n_objects:
+                        add(f"{name}[{i}][{j}]", f"index {idx} is out of range [0, {n_objects})")
+                if p == q:
+                    add(f"{name}[{i}]", f"connects object {p} to itself")
+        return problems
+
+    def is_valid(self) -> bool:
+        return not self.validate()
+
+    def check(self, source: str | None = None) -> Level:
+        """Return self if valid, else raise `InvalidLevel` listing every problem."""
+        problems = self.validate()
+        if problems:
+            raise InvalidLevel(problems, source)
+        return self
+
+    # ----------------------------------------------------------------------------- identity
+    def canonical(self) -> dict[str, Any]:
+        """A form that is equal for levels that are the same scene.
+
+        Coordinates are rounded to 0.01 px, each block's end points are put in lexicographic
+        order, blocks are sorted by (end points, eli, dynamic) and balls by (x, y, r); joint and
+        spring indices are remapped to the new order and sorted. Block order and end-point
+        order change the observation's row and action order but not the physics, so levels
+        that differ only in them hash the same.
+        """
+
+        def rnd(v: float) -> float:
+            return round(v, CANONICAL_DECIMALS) + 0.0  # + 0.0 folds -0.0 into 0.0
+
+        n_blocks = len(self.blocks)
+        eli = list(self.eli) + [0] * max(0, self.num_objects - len(self.eli))
+        dyn = list(self.dynamic) + [0] * max(0, self.num_objects - len(self.dynamic))
+        keyed = []
+        for i, (a, b) in enumerate(self.blocks):
+            pa, pb = (rnd(a[0]), rnd(a[1])), (rnd(b[0]), rnd(b[1]))
+            if pb < pa:
+                pa, pb = pb, pa
+            keyed.append(((pa, pb, eli[i], dyn[i]), i))
+        for j, (x, y, r) in enumerate(self.balls):
+            keyed.append((((rnd(x), rnd(y), rnd(r)), eli[n_blocks + j], dyn[n_blocks + j]), n_blocks + j))
+        block_order = sorted(keyed[:n_blocks])
+        ball_order = sorted(keyed[n_blocks:])
+        new_index = {old: new for new, (_, old) in enumerate(block_order + ball_order)}
+
+        def remap(pairs: tuple[Pair, ...]) -> list[list[int]]:
+            return sorted(sorted([new_index.get(p, p), new_index.get(q, q)]) for p, q in pairs)
+
+        return {
+            "block": [[list(k[0]), list(k[1])] for k, _ in block_order],
+            "ball": [list(k[0]) for k, _ in ball_order],
+            "eli": [k[2] for k, _ in block_order] + [k[1] for k, _ in ball_order],
+            "dynamic": [k[3] for k, _ in block_order] + [k[2] for k, _ in ball_order],
+            "joint": remap(self.joints),
+            "spring": remap(self.springs),
+        }
+
+    def stable_hash(self) -> str:
+        """16 hex digits of SHA-256 over the canonical form: equal for the same scene, stable
+        across processes and versions of Python."""
+        text = json.dumps(self.canonical(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def fast_backend_refusal(level: Level) -> str | None:
+    """Why the batched JAX simulator cannot run `level`, or None when it can.
+
+    That backend models exactly one dynamic ball against static blocks.
+    """
+    reasons = []
+    if len(level.balls) != 1:
+        reasons.append(f"{len(level.balls)} balls (it needs exactly one)")
+    n_dynamic_blocks = sum(level.dynamic[: level.num_blocks])
+    if n_dynamic_blocks:
+        reasons.append(f"{n_dynamic_blocks} dynamic block(s)")
+    if level.joints:
+        reasons.append("joints")
+    if level.springs:
+        reasons.append("springs")
+    if not reasons:
+        return None
+    return "the jax backend simulates one ball against static blocks; this level has " + ", ".join(reasons) + " (use --backend pymunk)"
