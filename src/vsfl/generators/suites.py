@@ -1,0 +1,260 @@
+"""Frozen test suites: JSON files inside the package, their loader and the command that remakes them.
+
+A suite file ``vsfl/data/suites/<suite>.json`` is one JSON object::
+
+    {"format": "vsfl-suite/1",
+     "suite": "procedural-shift",
+     "description": "one paragraph",
+     "made_by": {"command": "python -m vsfl.generators.suites --regenerate procedural", ...},
+     "levels": [{"name": "procedural-shift-000",
+                 "level": {I-PHYRE config dict: block, ball, eli, dynamic},
+                 "hash": "Level.stable_hash()",
+                 ...extra per-level fields (handmade: rationale, plan, checks)}, ...]}
+
+Known suites: procedural-shift and procedural-rotate (Appendix B, remade by
+``python -m vsfl.generators.suites --regenerate procedural``), handmade (15 adversarial levels
+with a solving plan each, ``--regenerate handmade``), and vlm-shift / vlm-rotate (made by the
+VLM pipeline, `vsfl.generators.vlm`, with `write_suite`). Any other ``*.json`` in the folder in
+this format is listed and loadable too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import tempfile
+from collections.abc import Iterable, Mapping, Sequence
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from vsfl.errors import UserError
+from vsfl.game.level import InvalidLevel, Level, LevelFormatError
+
+SUITE_FORMAT = "vsfl-suite/1"
+REGENERATE_PROCEDURAL = "python -m vsfl.generators.suites --regenerate procedural"
+REGENERATE_HANDMADE = "python -m vsfl.generators.suites --regenerate handmade"
+
+KNOWN_SUITES: dict[str, str] = {
+    "procedural-shift": REGENERATE_PROCEDURAL,
+    "procedural-rotate": REGENERATE_PROCEDURAL,
+    "handmade": REGENERATE_HANDMADE,
+    "vlm-shift": "the VLM pipeline (vsfl.generators.vlm), prompted to shift blocks",
+    "vlm-rotate": "the VLM pipeline (vsfl.generators.vlm), prompted to rotate blocks",
+}
+"""Suite name -> how its file is made (shown when the file is missing)."""
+
+PROCEDURAL_SEEDS = {"procedural-shift": 1001, "procedural-rotate": 1002}
+PROCEDURAL_COUNT = 100
+COORDINATE_DECIMALS = 2
+"""Suite files store coordinates rounded to 0.01 px (the canonical precision of `Level`)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class SuiteInfo:
+    """One suite: its name, whether its file is present, its level count (0 when absent), the
+    file path and how the file is made."""
+
+    name: str
+    present: bool
+    count: int
+    path: Path
+    made_by: str
+
+
+def suites_dir() -> Path:
+    """The package folder holding the suite files."""
+    return Path(str(resources.files("vsfl").joinpath("data/suites")))
+
+
+def suite_path(name: str, directory: Path | None = None) -> Path:
+    return (directory or suites_dir()) / f"{name}.json"
+
+
+def _read(path: Path, name: str) -> dict[str, Any]:
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise UserError(f"suite {name} ({path}): not JSON: {exc.msg} at line {exc.lineno}") from None
+    if not isinstance(data, Mapping) or data.get("format") != SUITE_FORMAT or not isinstance(data.get("levels"), list):
+        raise UserError(f"suite {name} ({path}): not a {SUITE_FORMAT} file (needs 'format' and a 'levels' list)")
+    return dict(data)
+
+
+def read_suite(name: str) -> dict[str, Any]:
+    """The raw suite object (metadata and level entries) of suite `name`, or of the file `name`
+    when it ends in ``.json``.
+
+    Raises `UserError` (one line) for an unknown suite, a missing file (saying how it is made)
+    or a file that is not a suite."""
+    if name.endswith(".json"):
+        path = Path(name)
+        if not path.is_file():
+            raise UserError(f"{path}: no such suite file")
+        return _read(path, path.stem)
+    path = suite_path(name)
+    if not path.is_file():
+        if name in KNOWN_SUITES:
+            raise UserError(f"suite {name} is not present ({path} is missing); it is made by {KNOWN_SUITES[name]}")
+        known = sorted(set(KNOWN_SUITES) | {p.stem for p in suites_dir().glob("*.json")})
+        raise UserError(f"unknown suite {name!r}; known: {', '.join(known)}")
+    return _read(path, name)
+
+
+def load_suite(name: str) -> list[tuple[str, Level]]:
+    """The suite's levels as (level name, `Level`) pairs, in file order, each validated.
+
+    Raises `UserError` naming the suite and level when an entry is malformed or invalid."""
+    data = read_suite(name)
+    out = []
+    for i, entry in enumerate(data["levels"]):
+        label = entry.get("name", f"#{i}") if isinstance(entry, Mapping) else f"#{i}"
+        try:
+            if not isinstance(entry, Mapping) or "level" not in entry:
+                raise LevelFormatError("entry: expected an object with 'name' and 'level'")
+            level = Level.from_dict(entry["level"]).check()
+        except (LevelFormatError, InvalidLevel) as exc:
+            raise UserError(f"suite {data.get('suite', name)} level {label}: {exc}") from None
+        out.append((str(label), level))
+    return out
+
+
+def suite_levels(name: str) -> list[Level]:
+    """The suite's levels without their names."""
+    return [level for _, level in load_suite(name)]
+
+
+def list_suites() -> list[SuiteInfo]:
+    """Every known suite (present or not) and every other suite file in the folder, by name."""
+    names = list(KNOWN_SUITES) + sorted(p.stem for p in suites_dir().glob("*.json") if p.stem not in KNOWN_SUITES)
+    infos = []
+    for name in names:
+        path = suite_path(name)
+        present = path.is_file()
+        count = len(read_suite(name)["levels"]) if present else 0
+        infos.append(SuiteInfo(name, present, count, path, KNOWN_SUITES.get(name, "(unknown)")))
+    return infos
+
+
+def round_level(level: Level, decimals: int = COORDINATE_DECIMALS) -> Level:
+    """`level` with every coordinate and radius rounded to `decimals` places."""
+
+    def rnd(v: float) -> float:
+        return round(float(v), decimals) + 0.0
+
+    blocks = tuple(((rnd(a[0]), rnd(a[1])), (rnd(b[0]), rnd(b[1]))) for a, b in level.blocks)
+    balls = tuple(tuple(rnd(v) for v in ball) for ball in level.balls)
+    return level.replace(blocks=blocks, balls=balls)
+
+
+def write_suite(
+    name: str,
+    description: str,
+    made_by: Mapping[str, Any],
+    entries: Iterable[Mapping[str, Any]],
+    directory: Path | None = None,
+) -> Path:
+    """Write suite `name` atomically (a temporary file renamed over the old one).
+
+    entries: mappings with "name" (str) and "level" (a valid `Level`) and any extra JSON fields,
+    kept as given. Levels are checked; "hash" is added. Returns the path written."""
+    levels = []
+    seen = set()
+    for entry in entries:
+        level: Level = entry["level"]
+        level.check(f"suite {name} level {entry['name']}")
+        if entry["name"] in seen:
+            raise ValueError(f"suite {name}: duplicate level name {entry['name']!r}")
+        seen.add(entry["name"])
+        record = {"name": entry["name"], "level": level.to_dict(), "hash": level.stable_hash()}
+        record.update({k: v for k, v in entry.items() if k not in ("name", "level")})
+        levels.append(record)
+    data = {"format": SUITE_FORMAT, "suite": name, "description": description, "made_by": dict(made_by),
+            "levels": levels}
+    path = suite_path(name, directory)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as handle:
+        handle.write(_dump(data))
+    os.replace(tmp, path)
+    return path
+
+
+def _dump(data: Mapping[str, Any]) -> str:
+    """JSON with one level entry per block of lines: readable diffs, compact coordinates."""
+    head = {k: v for k, v in data.items() if k != "levels"}
+    lines = json.dumps(head, indent=2)[:-2] + ',\n  "levels": [\n'
+    body = ",\n".join("    " + json.dumps(entry, separators=(", ", ": ")) for entry in data["levels"])
+    return lines + body + "\n  ]\n}\n"
+
+
+# --------------------------------------------------------------------------- procedural suites
+PROCEDURAL_DESCRIPTIONS = {
+    "procedural-shift": "Thesis Appendix B Procedural Shift: the ramp and stopper, the lower structure and the "
+    "ball shifted by separate uniform offsets; ball outside [20, 580] and blocks outside the world excluded.",
+    "procedural-rotate": "Thesis Appendix B Procedural Rotate: Shift's block offsets, the ball moved with the ramp "
+    "and stopper, then those three rotated by an angle in [-pi/4, pi/4] about the ramp's centre; same exclusions.",
+}
+
+
+def procedural_entries(suite: str, count: int = PROCEDURAL_COUNT) -> list[dict[str, Any]]:
+    """The entries of a procedural suite: level i is draw i of the suite's seed
+    (`sample_levels(suite, PROCEDURAL_SEEDS[suite], count)`), rounded to 0.01 px."""
+    from vsfl.generators.procedural import BALL_MARGIN
+    from vsfl.generators.registry import sample_levels
+
+    width = max(3, len(str(count - 1)))
+    entries = []
+    for i, level in enumerate(sample_levels(suite, PROCEDURAL_SEEDS[suite], count)):
+        level = round_level(level).check()
+        x, y, _ = level.balls[0]
+        assert BALL_MARGIN <= x <= 600 - BALL_MARGIN and BALL_MARGIN <= y <= 600 - BALL_MARGIN, (suite, i)
+        entries.append({"name": f"{suite}-{i:0{width}d}", "level": level})
+    return entries
+
+
+def regenerate_procedural(directory: Path | None = None, count: int = PROCEDURAL_COUNT) -> list[Path]:
+    """Write procedural-shift and procedural-rotate (`count` levels each). Returns the paths."""
+    import jax
+
+    import vsfl
+
+    paths = []
+    for suite, seed in PROCEDURAL_SEEDS.items():
+        made_by = {"command": REGENERATE_PROCEDURAL, "generator": suite, "seed": seed, "count": count,
+                   "keys": "level i = generator(jax.random.fold_in(jax.random.key(seed), i))",
+                   "rounding": f"coordinates rounded to {COORDINATE_DECIMALS} decimals",
+                   "vsfl_version": getattr(vsfl, "__version__", "unknown"), "jax_version": jax.__version__}
+        paths.append(write_suite(suite, PROCEDURAL_DESCRIPTIONS[suite], made_by, procedural_entries(suite, count),
+                                 directory))
+    return paths
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m vsfl.generators.suites --regenerate procedural|handmade|all [--out-dir DIR]``."""
+    parser = argparse.ArgumentParser(prog="python -m vsfl.generators.suites", description=__doc__.splitlines()[0])
+    parser.add_argument("--regenerate", choices=["procedural", "handmade", "all"], required=True)
+    parser.add_argument("--out-dir", type=Path, default=None, help="write here instead of the package folder")
+    parser.add_argument("--count", type=int, default=PROCEDURAL_COUNT, help="levels per procedural suite")
+    args = parser.parse_args(argv)
+    try:
+        paths = []
+        if args.regenerate in ("procedural", "all"):
+            paths += regenerate_procedural(args.out_dir, args.count)
+        if args.regenerate in ("handmade", "all"):
+            from vsfl.generators.handmade import regenerate_handmade
+
+            paths.append(regenerate_handmade(args.out_dir))
+    except UserError as exc:
+        print(f"vsfl: error: {exc}", file=sys.stderr)
+        return 2
+    for path in paths:
+        print(f"wrote {path}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
