@@ -70,4 +70,6 @@ ELIMINABLE_COLOUR = (164, 164, 164)
 FIXED_COLOUR = (0, 0, 0)
 DYNAMIC_COLOUR = (52, 152, 219)
 BALL_COLOUR = (255, 0, 0)
+BALL_ANGLE_LINE_COLOUR = (44, 62, 80)
+"""pymunk's default shape outline colour: the line from a ball's centre to its rim."""
 CONSTRAINT_COLOUR = (142, 68, 173)
