@@ -1,0 +1,138 @@
+"""The actor and the critic of the thesis (Appendix C): two towers of the same shape, no shared
+parameters.
+
+A tower reads the 122-float observation as 12 object rows of 9 features and 7 action rows of
+2 click coordinates (`vsfl.constants`):
+
+    objects [12, 9] -> per-object encoder 9 -> 32 -> 16 (one set of weights for every row)
+                    -> pooled over the rows: [sum, max] of the encodings of the rows that are
+                       not all zero (padding and eliminated objects are zero rows), 2 x 16;
+                       an empty scene pools to zeros
+    actions [7, 2]  -> per-action encoder 2 -> 8 -> 16 (one set of weights for every action),
+                       the 7 encodings concatenated in action order, 7 x 16
+    [pooled, actions] (144) -> MLP 256 -> 256 -> head (actor: 7 logits; critic: 1 value)
+
+Sum and max pooling make the tower invariant to the order of the object rows (the thesis asks
+that block order not matter); sum keeps how many objects there are and how much of each feature,
+max keeps the extreme ones. Action encodings are concatenated, not pooled, because action k
+clicks the k-th eliminable block: the logits must know which slot is which.
+
+Initialisation follows CleanRL: orthogonal weights, gain sqrt(2) in hidden layers, 0.01 on the
+actor's head, 1 on the critic's head, zero biases.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vsfl.constants import MAX_OBJECTS, NUM_ACTIONS, OBJECT_FEATURES, OBSERVATION_SIZE
+
+OBJECT_PART = MAX_OBJECTS * OBJECT_FEATURES
+"""Observation floats that describe objects (12 x 9 = 108); the rest are action positions."""
+
+_ACTIVATIONS = {"tanh": jnp.tanh, "relu": nn.relu}
+
+
+def _dense(features: int, gain: float, name: str) -> nn.Dense:
+    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(gain), bias_init=nn.initializers.zeros,
+                    name=name)
+
+
+def split_observation(obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """obs [..., 122] -> (objects [..., 12, 9], action positions [..., 7, 2])."""
+    if obs.shape[-1] != OBSERVATION_SIZE:
+        raise ValueError(f"observation must have {OBSERVATION_SIZE} floats on its last axis, got {obs.shape}")
+    lead = obs.shape[:-1]
+    objects = obs[..., :OBJECT_PART].reshape(lead + (MAX_OBJECTS, OBJECT_FEATURES))
+    actions = obs[..., OBJECT_PART:].reshape(lead + (NUM_ACTIONS, 2))
+    return objects, actions
+
+
+class Tower(nn.Module):
+    """One network of Appendix C: obs [..., 122] -> [..., outputs]."""
+
+    outputs: int
+    head_gain: float
+    object_hidden: int = 32
+    object_embed: int = 16
+    action_hidden: int = 8
+    action_embed: int = 16
+    mlp_hidden: Sequence[int] = (256, 256)
+    activation: str = "tanh"
+
+    @nn.compact
+    def __call__(self, obs: jnp.ndarray) -> jnp.ndarray:
+        act = _ACTIVATIONS[self.activation]
+        hidden_gain = float(np.sqrt(2.0))
+        objects, actions = split_observation(obs)
+
+        # OBJECTS: one encoder applied to every row (a batched matmul over [..., 12, 9]).
+        present = jnp.any(objects != 0.0, axis=-1, keepdims=True)  # [..., 12, 1]
+        h = act(_dense(self.object_hidden, hidden_gain, "object_1")(objects))
+        h = act(_dense(self.object_embed, hidden_gain, "object_2")(h))
+        pooled_sum = jnp.sum(jnp.where(present, h, 0.0), axis=-2)
+        pooled_max = jnp.max(jnp.where(present, h, -jnp.inf), axis=-2)
+        pooled_max = jnp.where(jnp.any(present, axis=-2), pooled_max, 0.0)
+
+        # ACTIONS: one encoder per action slot, outputs kept in action order.
+        a = act(_dense(self.action_hidden, hidden_gain, "action_1")(actions))
+        a = act(_dense(self.action_embed, hidden_gain, "action_2")(a))
+        a = a.reshape(a.shape[:-2] + (NUM_ACTIONS * self.action_embed,))
+
+        x = jnp.concatenate([pooled_sum, pooled_max, a], axis=-1)
+        for i, width in enumerate(self.mlp_hidden):
+            x = act(_dense(width, hidden_gain, f"mlp_{i}")(x))
+        return _dense(self.outputs, self.head_gain, "head")(x)
+
+
+@dataclasses.dataclass(frozen=True)
+class Networks:
+    """The actor and the critic. Parameters are a dict {"actor": ..., "critic": ...}; the two
+    never share a leaf, so one can be swapped for another run's (the critic-swap experiment)."""
+
+    actor: Tower
+    critic: Tower
+
+    def init(self, key: jax.Array) -> dict:
+        """Fresh parameters {"actor", "critic"}."""
+        actor_key, critic_key = jax.random.split(key)
+        dummy = jnp.zeros((1, OBSERVATION_SIZE), jnp.float32)
+        return {"actor": self.actor.init(actor_key, dummy)["params"],
+                "critic": self.critic.init(critic_key, dummy)["params"]}
+
+    def logits(self, params: dict, obs: jnp.ndarray) -> jnp.ndarray:
+        """obs [..., 122] -> action logits [..., 7]."""
+        return self.actor.apply({"params": params["actor"]}, obs)
+
+    def value(self, params: dict, obs: jnp.ndarray) -> jnp.ndarray:
+        """obs [..., 122] -> state value [...] (in scaled reward units)."""
+        return self.critic.apply({"params": params["critic"]}, obs)[..., 0]
+
+
+def make_networks(config) -> Networks:
+    """The actor and critic of a `PPOConfig` (only its network fields are read)."""
+    shape = dict(object_hidden=config.object_hidden, object_embed=config.object_embed,
+                 action_hidden=config.action_hidden, action_embed=config.action_embed,
+                 mlp_hidden=tuple(config.mlp_hidden), activation=config.activation)
+    return Networks(actor=Tower(outputs=NUM_ACTIONS, head_gain=0.01, **shape),
+                    critic=Tower(outputs=1, head_gain=1.0, **shape))
+
+
+def dense_layer_shapes(config) -> list[tuple[int, int, int]]:
+    """(rows per sample, fan_in, fan_out) of every dense layer of ONE tower, in order; the FLOP
+    count of the benchmark is built from it (a layer costs 2 x rows x fan_in x fan_out FLOPs
+    forward per sample). The head is listed with the actor's 7 outputs."""
+    widths = [config.object_embed * 2 + NUM_ACTIONS * config.action_embed, *config.mlp_hidden]
+    shapes = [(MAX_OBJECTS, OBJECT_FEATURES, config.object_hidden),
+              (MAX_OBJECTS, config.object_hidden, config.object_embed),
+              (NUM_ACTIONS, 2, config.action_hidden),
+              (NUM_ACTIONS, config.action_hidden, config.action_embed)]
+    shapes += [(1, widths[i], widths[i + 1]) for i in range(len(widths) - 1)]
+    shapes.append((1, widths[-1], NUM_ACTIONS))
+    return shapes

@@ -1,0 +1,154 @@
+"""Playing the current policy in a batch of environments, under jit.
+
+`make_play` builds `play(params, key, levels, resample=None)`: env b starts on `levels[b]` and
+runs `num_steps` policy steps; an episode that ends (solved: terminated; 15 s: truncated) is
+replaced by a fresh one on the same level, or on `resample(key)` when a level source is given.
+The auto-reset is done here (with the env's `step` and `reset_to_level`) rather than by
+`auto_reset_step`, because a truncated step must keep its final observation's value for the
+bootstrap (`gae.py`).
+
+The env is any object with the functions of `vsfl.game.env` (`reset_to_level`, `step`); the
+default is that module.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from vsfl.ppo.losses import action_log_probs
+from vsfl.ppo.networks import Networks
+
+LevelSource = Callable[[jax.Array], Any]
+"""A jittable `key -> LevelArrays` (one level)."""
+
+
+def default_env():
+    """The functional env of `vsfl.game.env`."""
+    from vsfl.game import env
+
+    return env
+
+
+@struct.dataclass
+class Trajectory:
+    """A rollout, time-major: every leaf is [T, N] (obs [T, N, 122]).
+
+    values: V(obs_t). truncation_values: V(final observation) where the step was truncated
+    (undefined elsewhere). episode_returns / episode_lengths: the undiscounted (scaled) return
+    and the length in steps of the episode that ended at this step (0 where none ended).
+    """
+
+    obs: jnp.ndarray
+    actions: jnp.ndarray
+    log_probs: jnp.ndarray
+    values: jnp.ndarray
+    rewards: jnp.ndarray
+    terminated: jnp.ndarray
+    truncated: jnp.ndarray
+    truncation_values: jnp.ndarray
+    solved: jnp.ndarray
+    episode_returns: jnp.ndarray
+    episode_lengths: jnp.ndarray
+
+    @property
+    def done(self) -> jnp.ndarray:
+        return jnp.logical_or(self.terminated, self.truncated)
+
+
+@struct.dataclass
+class Outcomes:
+    """What a scoring play keeps per step, [T, N]: how the step ended its episode, if it did."""
+
+    terminated: jnp.ndarray
+    truncated: jnp.ndarray
+    solved: jnp.ndarray
+
+    @property
+    def done(self) -> jnp.ndarray:
+        return jnp.logical_or(self.terminated, self.truncated)
+
+
+def _select(mask: jnp.ndarray, new, old):
+    """Per-env choice between two batched pytrees (mask [N])."""
+    def pick(a, b):
+        return jnp.where(mask.reshape(mask.shape + (1,) * (a.ndim - 1)), a, b)
+
+    return jax.tree.map(pick, new, old)
+
+
+def make_play(env_params, networks: Networks, num_steps: int, *, record: bool = True, greedy: bool = False,
+              env=None):
+    """Build `play(params, key, levels, resample=None)`.
+
+    levels: a LevelArrays batch [N]; resample: None or a `LevelSource`. Returns
+    (Trajectory, last_value f32[N]) when `record`, else (Outcomes, None). Actions are sampled
+    from the policy, or its argmax when `greedy`. Pure and jittable (num_steps, record and greedy
+    are static).
+    """
+    env = env or default_env()
+    batched_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+    batched_reset = jax.vmap(env.reset_to_level, in_axes=(0, 0, None))
+
+    def play(params, key, levels, resample: LevelSource | None = None):
+        num_envs = levels.ball.shape[0]
+        reset_key, key = jax.random.split(key)
+        obs, state = batched_reset(jax.random.split(reset_key, num_envs), levels, env_params)
+        zeros = jnp.zeros((num_envs,), jnp.float32)
+
+        def one_step(carry, step_key):
+            obs, state, episode_return, episode_length = carry
+            act_key, env_key, reset_key, level_key = jax.random.split(step_key, 4)
+            # ACT
+            logits = networks.logits(params, obs)
+            if greedy:
+                action = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+            else:
+                action = jax.random.categorical(act_key, logits).astype(jnp.int32)
+            # SIMULATE
+            next_obs, next_state, reward, terminated, truncated, info = batched_step(
+                jax.random.split(env_key, num_envs), state, action, env_params)
+            done = jnp.logical_or(terminated, truncated)
+            episode_return = episode_return + reward
+            episode_length = episode_length + 1.0
+
+            # The value of a truncated episode's last observation, before the reset replaces it.
+            # Envs start in step, so truncations come in few steps: skip the critic otherwise.
+            if record:
+                truncation_value = jax.lax.cond(jnp.any(truncated), lambda: networks.value(params, next_obs),
+                                                lambda: jnp.zeros_like(reward))
+
+            # AUTO-RESET the envs whose episode ended (only computed on steps where one did).
+            def reset_done():
+                if resample is None:
+                    reset_levels = levels
+                else:
+                    reset_levels = jax.vmap(resample)(jax.random.split(level_key, num_envs))
+                fresh_obs, fresh_state = batched_reset(jax.random.split(reset_key, num_envs), reset_levels,
+                                                       env_params)
+                return _select(done, (fresh_obs, fresh_state), (next_obs, next_state))
+
+            next_obs, next_state = jax.lax.cond(jnp.any(done), reset_done, lambda: (next_obs, next_state))
+            solved = jnp.logical_and(done, info["solved"])
+            carry = (next_obs, next_state, jnp.where(done, 0.0, episode_return),
+                     jnp.where(done, 0.0, episode_length))
+            if not record:
+                return carry, Outcomes(terminated=terminated, truncated=truncated, solved=solved)
+            step = Trajectory(obs=obs, actions=action, log_probs=action_log_probs(logits, action),
+                              values=networks.value(params, obs), rewards=reward, terminated=terminated,
+                              truncated=truncated, truncation_values=truncation_value, solved=solved,
+                              episode_returns=jnp.where(done, episode_return, 0.0),
+                              episode_lengths=jnp.where(done, episode_length, 0.0))
+            return carry, step
+
+        carry = (obs, state, zeros, zeros)
+        (last_obs, _, _, _), steps = jax.lax.scan(one_step, carry, jax.random.split(key, num_steps))
+        if not record:
+            return steps, None
+        return steps, networks.value(params, last_obs)
+
+    return play
