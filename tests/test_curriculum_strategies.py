@@ -352,3 +352,28 @@ def test_registry_rejects_bad_requests():
         PLRConfig(score_function="regret")
     with pytest.raises(UserError, match="buffer_size"):
         SFLConfig(num_candidates=10, buffer_size=20)
+
+
+@pytest.mark.parametrize("method", ["sfl", "v-sfl"])
+def test_reevaluation_follows_a_given_iteration_and_stays_a_branch_under_vmap(method):
+    curriculum, _ = build(method)  # update_interval 3
+    key = jax.random.key(0)
+    state, runner = curriculum.init(key), new_runner(CANDIDATES[method])
+    step = jax.jit(lambda s, r, k, i: curriculum.step(s, r, k, CALLBACKS, iteration=i))
+    _, runner, _ = step(state, runner, key, jnp.int32(5))
+    assert int(runner["estimate_calls"]) == 0  # 5 % 3 != 0, whatever the state's own counter says
+    _, runner, _ = step(state, runner, key, jnp.int32(6))
+    assert int(runner["estimate_calls"]) == 1
+
+    keys = jax.random.split(key, 2)
+    states = jax.vmap(curriculum.init)(keys)
+    runners = jax.vmap(lambda _: new_runner(CANDIDATES[method]))(keys)
+
+    def vmapped(iteration_axis):
+        return jax.vmap(lambda s, r, k, i: curriculum.step(s, r, k, CALLBACKS, iteration=i),
+                        in_axes=(0, 0, 0, iteration_axis))
+
+    shared = jax.make_jaxpr(vmapped(None))(states, runners, keys, jnp.int32(0))
+    per_seed = jax.make_jaxpr(vmapped(0))(states, runners, keys, jnp.zeros(2, jnp.int32))
+    # an unbatched iteration keeps the re-evaluation a real conditional; a batched one does not
+    assert "cond[" in str(shared) and "cond[" not in str(per_seed)

@@ -27,7 +27,7 @@ def make_dr(config: DRConfig, level_source: LevelSource, name: str = "dr") -> Cu
     def init(key):
         return DRState(iteration=jnp.zeros((), jnp.int32))
 
-    def step(state: DRState, runner, key, callbacks: Callbacks):
+    def step(state: DRState, runner, key, callbacks: Callbacks, iteration=None):
         level_key, rollout_key = jax.random.split(key)
         levels = sample_levels(level_source, level_key, callbacks.num_envs)
         resample = level_source if config.resample_per_episode else None

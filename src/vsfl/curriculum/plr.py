@@ -51,7 +51,7 @@ def make_plr(config: PLRConfig, level_source: LevelSource, name: str = "plr",
         buffer = level_buffer.empty_buffer(example, config.buffer_size)
         return PLRState(buffer=buffer, iteration=jnp.zeros((), jnp.int32), replays=jnp.zeros((), jnp.int32))
 
-    def step(state: PLRState, runner, key, callbacks: Callbacks):
+    def step(state: PLRState, runner, key, callbacks: Callbacks, iteration=None):
         decide_key, new_key, replay_key = jax.random.split(key, 3)
         replay = level_buffer.should_replay(state.buffer, decide_key, config.replay_prob, config.min_fill_ratio)
 

@@ -42,7 +42,7 @@ def make_sfl(config: SFLConfig, level_source: LevelSource, name: str = "sfl") ->
                         valid=jnp.zeros(config.buffer_size, bool), iteration=jnp.zeros((), jnp.int32),
                         refreshes=jnp.zeros((), jnp.int32))
 
-    def step(state: SFLState, runner, key, callbacks: Callbacks):
+    def step(state: SFLState, runner, key, callbacks: Callbacks, iteration=None):
         if config.num_buffer_envs > callbacks.num_envs:
             raise UserError(f"sfl num_buffer_envs={config.num_buffer_envs} exceeds the {callbacks.num_envs} training envs")
         refresh_key, pick_key, fresh_key, rollout_key = jax.random.split(key, 4)
@@ -67,7 +67,7 @@ def make_sfl(config: SFLConfig, level_source: LevelSource, name: str = "sfl") ->
         def keep(state, runner):
             return state, runner, {"curriculum/sfl_refreshed": jnp.asarray(0.0, jnp.float32)}
 
-        due = state.iteration % config.update_interval == 0
+        due = (state.iteration if iteration is None else iteration) % config.update_interval == 0
         state, runner, metrics = cond_with_metrics(due, refresh, keep, state, runner)
 
         num_envs = callbacks.num_envs

@@ -71,11 +71,17 @@ class Curriculum(NamedTuple):
 
     name: the method name (`dr`, `plr`, `accel`, `sfl`, `v-uniform`, `v-plr`, `v-accel`, `v-sfl`).
     init: `key -> CurriculumState`, a pytree (buffer etc.).
-    step: `(state, runner, key, callbacks) -> (state, runner, metrics)`, one PPO iteration's worth
-          of curriculum; calls `rollout_and_score(..., train=True)` exactly once; metrics are
-          scalars namespaced `curriculum/...`. Jittable (callbacks are closed over statically).
+    step: `(state, runner, key, callbacks, iteration=None) -> (state, runner, metrics)`, one PPO
+          iteration's worth of curriculum; training branches call `rollout_and_score(...,
+          train=True)` exactly once (PLR⊥'s new-level branch only scores); metrics are scalars,
+          the curriculum's namespaced `curriculum/...` plus the training rollout's own. Jittable
+          (callbacks are closed over statically).
+          `iteration` (optional, i32[]): the PPO iteration index. SFL and V-SFL then schedule
+          their re-evaluations on it instead of their own counter; pass it unbatched (vmap
+          in_axes None) when vmapping over seeds, so that the re-evaluation stays a real
+          `lax.cond` branch (a batched predicate makes vmap run both branches every iteration).
     """
 
     name: str
     init: Callable[[PRNGKey], CurriculumState]
-    step: Callable[[CurriculumState, Runner, PRNGKey, Callbacks], tuple[CurriculumState, Runner, dict]]
+    step: Callable[..., tuple[CurriculumState, Runner, dict]]

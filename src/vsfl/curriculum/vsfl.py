@@ -57,7 +57,7 @@ def make_vsfl(config: VSFLConfig, pool: LevelArrays, name: str = "v-sfl") -> Cur
                          success_rate=jnp.zeros(subsample, jnp.float32), iteration=jnp.zeros((), jnp.int32),
                          refreshes=jnp.zeros((), jnp.int32))
 
-    def step(state: VSFLState, runner, key, callbacks: Callbacks):
+    def step(state: VSFLState, runner, key, callbacks: Callbacks, iteration=None):
         refresh_key, pick_key, rollout_key = jax.random.split(key, 3)
 
         def refresh(state, runner):
@@ -74,7 +74,7 @@ def make_vsfl(config: VSFLConfig, pool: LevelArrays, name: str = "v-sfl") -> Cur
         def keep(state, runner):
             return state, runner, {"curriculum/vsfl_refreshed": jnp.asarray(0.0, jnp.float32)}
 
-        due = state.iteration % config.update_interval == 0
+        due = (state.iteration if iteration is None else iteration) % config.update_interval == 0
         state, runner, metrics = cond_with_metrics(due, refresh, keep, state, runner)
 
         indices, uniform = sample_pool_indices(pick_key, state.weights, state.buffer_indices, size,
