@@ -17,17 +17,23 @@ I-PHYRE configures it) for this scene, in float32:
    accumulated-impulse clamps) over the contacts, in block order.
 
 Elimination is a mask (`PhysicsState.block_active`). Contacts are solved in at most
-`contact_slots` slots per step: the touching blocks of lowest index. Functions here act on
-ONE scene (a ball and its blocks); batch them with `jax.vmap`.
+`contact_slots` slots per step: the touching blocks of lowest index.
+
+The public functions act on ONE scene and batch with `jax.vmap`. Internally every operation is
+element-wise over "lanes" (any trailing batch shape), with per-block quantities indexed along
+the leading axis; `step_frames` carries a custom vmap rule that moves the batch axis last so
+that, batched, each quantity is one contiguous vector and a frame compiles to a few fused
+vector loops instead of many small reductions.
 
 Parameters that are traced (dt, gravity, friction...) live in `PhysicsParams`; those that fix
-shapes or loop counts (`solver_iterations`, `substeps`, `contact_slots`) are static fields, so
-a params object is hashable-by-static-part and safe to pass to jitted functions.
+loop counts (`solver_iterations`, `substeps`, `contact_slots`) are static fields.
 
 Units: pixels, seconds; y points down.
 """
 
 from __future__ import annotations
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -36,7 +42,7 @@ from flax import struct
 from vsfl import constants as C
 
 NEVER_TOUCHED = 1 << 20
-"""`ContactCache.age` of a block the ball has not touched (or not for long)."""
+"""`PhysicsState.age` of a block the ball has not touched (or not for long)."""
 
 
 @struct.dataclass
@@ -68,7 +74,7 @@ class PhysicsParams:
 class Scene:
     """What does not change during an episode. Shapes for one scene.
 
-    block_a, block_b: (N, 2) end points; ball_radius: (); ball_mass from params.
+    block_a, block_b: (N, 2) end points in pixels; ball_radius: ().
     """
 
     block_a: jnp.ndarray
@@ -80,10 +86,10 @@ class Scene:
 class PhysicsState:
     """The ball, the per-block contact cache and the elimination mask. Shapes for one scene.
 
-    position, velocity, bias_velocity: (2,); angle, angular_velocity, bias_angular_velocity: ();
-    normal_impulse, tangent_impulse: (N,) accumulated impulses cached per block;
-    age: (N,) int32 steps since the ball last touched each block (`NEVER_TOUCHED` if not);
-    block_active: (N,) bool, False for padding and eliminated blocks.
+    position, velocity, bias_velocity: (2,) pixels, pixels/s; angle (rad), angular_velocity,
+    bias_angular_velocity: (); normal_impulse, tangent_impulse: (N,) accumulated impulses cached
+    per block; age: (N,) int32 steps since the ball last touched each block (`NEVER_TOUCHED`
+    if not); block_active: (N,) bool, False for padding and eliminated blocks.
     """
 
     position: jnp.ndarray
@@ -116,150 +122,340 @@ def initial_state(ball_xy: jnp.ndarray, block_active: jnp.ndarray) -> PhysicsSta
     )
 
 
+# ------------------------------------------------------------------------------------------
+# Lane-wise kernel. Every leaf below has trailing "lane" axes (one lane per scene); per-block
+# leaves have the block index as their FIRST axis. Ball quantities are plain lane arrays.
+
+
+@struct.dataclass
+class _Lanes:
+    """Kernel state: ball scalars (lanes), per-block cache (N, lanes)."""
+
+    x: jnp.ndarray
+    y: jnp.ndarray
+    vx: jnp.ndarray
+    vy: jnp.ndarray
+    angle: jnp.ndarray
+    w: jnp.ndarray
+    bvx: jnp.ndarray
+    bvy: jnp.ndarray
+    bw: jnp.ndarray
+    jn: jnp.ndarray
+    jt: jnp.ndarray
+    age: jnp.ndarray
+    active: jnp.ndarray
+
+
+@struct.dataclass
+class _SceneLanes:
+    """Per-block segment start, direction and 1/|d|^2 (N, lanes); ball radius (lanes)."""
+
+    ax: jnp.ndarray
+    ay: jnp.ndarray
+    dx: jnp.ndarray
+    dy: jnp.ndarray
+    inv_length_sq: jnp.ndarray
+    radius: jnp.ndarray
+
+
+def _scene_lanes(block_a, block_b, radius) -> _SceneLanes:
+    """block_a, block_b: (N, 2, lanes...)."""
+    ax, ay = block_a[:, 0], block_a[:, 1]
+    dx, dy = block_b[:, 0] - ax, block_b[:, 1] - ay
+    length_sq = dx * dx + dy * dy
+    inv = jnp.where(length_sq > 0, 1.0 / jnp.where(length_sq > 0, length_sq, 1.0), 0.0)
+    return _SceneLanes(ax, ay, dx, dy, inv, radius)
+
+
 def _cross(ax, ay, bx, by):
     return ax * by - ay * bx
 
 
-def _solve_step(state: PhysicsState, scene: Scene, params: PhysicsParams, dt) -> PhysicsState:
+def _chipmunk_step(s: _Lanes, scene: _SceneLanes, params: PhysicsParams, dt) -> _Lanes:
     """One Chipmunk space step of length `dt` (see the module docstring for the order)."""
-    radius = scene.ball_radius
-    mass = jnp.float32(params.ball_mass)
-    inv_mass = 1.0 / mass
-    inv_moment = 1.0 / (mass * radius * radius * 0.5)  # moment_for_circle(m, 0, r) = m r^2 / 2
+    n_blocks = s.jn.shape[0]
+    slots = params.contact_slots
+    radius = scene.radius
+    inv_mass = 1.0 / jnp.float32(params.ball_mass)
+    inv_moment = 2.0 * inv_mass / (radius * radius)  # moment_for_circle(m, 0, r) = m r^2 / 2
+    lane_zero = jnp.zeros_like(s.x)
 
     # 1. Positions, with last step's velocity and bias velocity.
-    px = state.position[0] + (state.velocity[0] + state.bias_velocity[0]) * dt
-    py = state.position[1] + (state.velocity[1] + state.bias_velocity[1]) * dt
-    angle = state.angle + (state.angular_velocity + state.bias_angular_velocity) * dt
-    vx, vy, w = state.velocity[0], state.velocity[1], state.angular_velocity
+    x = s.x + (s.vx + s.bvx) * dt
+    y = s.y + (s.vy + s.bvy) * dt
+    angle = s.angle + (s.w + s.bw) * dt
+    vx, vy, w = s.vx, s.vy, s.w
 
-    # 2. Narrow phase against every block: closest point on the segment (Chipmunk CircleToSegment).
-    ax, ay = scene.block_a[:, 0], scene.block_a[:, 1]
-    dx, dy = scene.block_b[:, 0] - ax, scene.block_b[:, 1] - ay
-    length_sq = dx * dx + dy * dy
-    t = jnp.clip((dx * (px - ax) + dy * (py - ay)) / length_sq, 0.0, 1.0)
-    delta_x, delta_y = ax + dx * t - px, ay + dy * t - py
-    dist_sq = delta_x * delta_x + delta_y * delta_y
+    # 2. Narrow phase (Chipmunk CircleToSegment) for all blocks at once: (N, lanes) arrays.
+    #    `optimization_barrier`s below keep XLA from recomputing a stage inside every consumer
+    #    (XLA:CPU fuses each output separately and would duplicate shared work many times).
     min_dist = radius + params.block_radius
-    touching = state.block_active & (dist_sq < min_dist * min_dist)
-    dist = jnp.sqrt(dist_sq)
-    safe = dist > 0.0
-    inv_dist = jnp.where(safe, 1.0 / jnp.where(safe, dist, 1.0), 0.0)
-    # Coincident centre and segment: Chipmunk uses the segment's normal rperp(unit(b - a)).
-    inv_len = jax.lax.rsqrt(length_sq)
-    nx = jnp.where(safe, delta_x * inv_dist, dy * inv_len)
-    ny = jnp.where(safe, delta_y * inv_dist, -dx * inv_len)
-    separation = dist - min_dist  # (p2 - p1) . n, negative when overlapping
+    t = jnp.clip((scene.dx * (x - scene.ax) + scene.dy * (y - scene.ay)) * scene.inv_length_sq, 0.0, 1.0)
+    delta_x = scene.ax + scene.dx * t - x
+    delta_y = scene.ay + scene.dy * t - y
+    dist_sq = delta_x * delta_x + delta_y * delta_y
+    touching = s.active & (dist_sq < min_dist * min_dist)
+    age = jnp.minimum(s.age + 1, NEVER_TOUCHED)
+    # Persistence: a contact that touched last step is warm-started; one coming back within
+    # `persistence` steps keeps its impulses without the warm start.
+    keep = age <= params.persistence
+    cached_jn = jnp.where(keep, s.jn, 0.0)
+    cached_jt = jnp.where(keep, s.jt, 0.0)
+    delta_x, delta_y, dist_sq, touching, cached_jn, cached_jt = jax.lax.optimization_barrier(
+        (delta_x, delta_y, dist_sq, touching, cached_jn, cached_jt)
+    )
 
-    # Contact persistence: warm start only a contact that also touched last step; a contact
-    # coming back within `persistence` steps keeps its cached impulses but is not warm-started.
-    age = state.age + 1
-    keep_cache = age <= params.persistence
-    warm = touching & (age == 1)
-    jn_cached = jnp.where(touching & keep_cache, state.normal_impulse, 0.0)
-    jt_cached = jnp.where(touching & keep_cache, state.tangent_impulse, 0.0)
+    # Slot assignment: the touching blocks of lowest index fill the slots in order.
+    ranks, count = [], jnp.zeros(x.shape, jnp.int32)
+    for i in range(n_blocks):
+        ranks.append(jnp.where(touching[i], count, -1))
+        count = count + touching[i].astype(jnp.int32)
+    slot_of_block = jax.lax.optimization_barrier(jnp.stack(ranks))  # (N, lanes), -1 if not touching
+    block_ids = jnp.arange(n_blocks, dtype=jnp.int32).reshape((n_blocks,) + (1,) * x.ndim)
 
-    # Gather the touching blocks of lowest index into `contact_slots` slots.
-    slots = params.contact_slots
-    rank = jnp.cumsum(touching.astype(jnp.int32)) - 1
-    onehot = touching[None, :] & (rank[None, :] == jnp.arange(slots)[:, None])  # (K, N)
-    used = onehot.any(axis=1)  # (K,)
+    def gather(k, values):
+        return jnp.sum(jnp.where(slot_of_block == k, values, jnp.zeros_like(values)), axis=0)
 
-    def gather(values):
-        return jnp.sum(jnp.where(onehot, values[None, :], 0.0), axis=1)
+    slot_block = [jnp.max(jnp.where(slot_of_block == k, block_ids, -1), axis=0) for k in range(slots)]
+    slot_dx = [gather(k, delta_x) for k in range(slots)]
+    slot_dy = [gather(k, delta_y) for k in range(slots)]
+    slot_dsq = [gather(k, dist_sq) for k in range(slots)]
+    slot_jn = [gather(k, cached_jn) for k in range(slots)]
+    slot_jt = [gather(k, cached_jt) for k in range(slots)]
+    slot_warm = [gather(k, (age == 1).astype(jnp.float32)) > 0 for k in range(slots)]
+    slot_seg = [(gather(k, scene.dx), gather(k, scene.dy)) for k in range(slots)]
+    slot_block, slot_dx, slot_dy, slot_dsq, slot_jn, slot_jt, slot_warm, slot_seg = jax.lax.optimization_barrier(
+        (slot_block, slot_dx, slot_dy, slot_dsq, slot_jn, slot_jt, slot_warm, slot_seg)
+    )
 
-    snx, sny, ssep = gather(nx), gather(ny), gather(separation)
-    jn, jt = gather(jn_cached), gather(jt_cached)
-    swarm = jnp.sum(onehot & warm[None, :], axis=1) > 0
-
-    # 3. Pre-step. r1 = n * radius: the contact point on the ball relative to its centre.
-    r1x, r1y = snx * radius, sny * radius
-    cross_n = _cross(r1x, r1y, snx, sny)
-    cross_t = _cross(r1x, r1y, -sny, snx)
-    normal_mass = 1.0 / (inv_mass + inv_moment * cross_n * cross_n)
-    tangent_mass = 1.0 / (inv_mass + inv_moment * cross_t * cross_t)
+    # 3. Pre-step each slot. The contact point on the ball is r1 = R n, so cross(r1, n) = 0 and
+    #    cross(r1, t) = R for the tangent t = perp(n): the normal mass is m and the tangent mass
+    #    1 / (1/m + R^2 / I) (Chipmunk's k_scalar with a static partner), the normal impulse
+    #    never spins the ball and the friction impulse spins it by R / I per unit.
     bias_coef = 1.0 - jnp.power(jnp.float32(params.collision_bias), dt)
-    bias = -bias_coef * jnp.minimum(0.0, ssep + params.collision_slop) / dt
-    # Relative velocity of the (static) block w.r.t. the ball at the contact: -(v + perp(r1) w).
-    bounce = -((vx - r1y * w) * snx + (vy + r1x * w) * sny) * params.elasticity
+    mass = jnp.float32(params.ball_mass)
+    tangent_mass = 1.0 / (inv_mass + inv_moment * radius * radius)
+    spin = inv_moment * radius
+    used, nx, ny, bias, bounce = ([] for _ in range(5))
+    for k in range(slots):
+        dist = jnp.sqrt(slot_dsq[k])
+        safe = dist > 0.0
+        inv_dist = 1.0 / jnp.where(safe, dist, 1.0)
+        # Coincident centre and segment: Chipmunk falls back on the segment normal rperp(unit(d)).
+        seg_dx, seg_dy = slot_seg[k]
+        inv_seg = jax.lax.rsqrt(jnp.maximum(seg_dx * seg_dx + seg_dy * seg_dy, 1e-12))
+        n_x = jnp.where(safe, slot_dx[k] * inv_dist, seg_dy * inv_seg)
+        n_y = jnp.where(safe, slot_dy[k] * inv_dist, -seg_dx * inv_seg)
+        separation = dist - min_dist  # (p2 - p1) . n, negative when overlapping
+        used.append(slot_block[k] >= 0)
+        nx.append(n_x)
+        ny.append(n_y)
+        bias.append(-bias_coef * jnp.minimum(0.0, separation + params.collision_slop) / dt)
+        # Normal relative velocity (block minus ball) at the contact: -(v . n).
+        bounce.append(-(vx * n_x + vy * n_y) * params.elasticity)
 
     # 4. Velocities.
     vx = vx + params.gravity_x * dt
     vy = vy + params.gravity_y * dt
 
-    # 5. Warm start (dt_coef = 1 at a constant step).
-    def apply(vx, vy, w, jx, jy, r1x, r1y):
-        # The block gets +j, the ball -j.
-        return vx - jx * inv_mass, vy - jy * inv_mass, w - inv_moment * _cross(r1x, r1y, jx, jy)
-
+    # 5. Warm start (dt_coef = 1 at a constant step): impulse n jn + t jt on the block, minus on the ball.
     for k in range(slots):
-        on = used[k] & swarm[k]
-        jx = jnp.where(on, snx[k] * jn[k] - sny[k] * jt[k], 0.0)
-        jy = jnp.where(on, sny[k] * jn[k] + snx[k] * jt[k], 0.0)
-        vx, vy, w = apply(vx, vy, w, jx, jy, r1x[k], r1y[k])
+        on = used[k] & slot_warm[k]
+        jn_k, jt_k = jnp.where(on, slot_jn[k], 0.0), jnp.where(on, slot_jt[k], 0.0)
+        vx = vx - (nx[k] * jn_k - ny[k] * jt_k) * inv_mass
+        vy = vy - (ny[k] * jn_k + nx[k] * jt_k) * inv_mass
+        w = w - spin * jt_k
 
-    # 6. Sequential impulses.
-    def iteration(_, carry):
-        vx, vy, w, bvx, bvy, bw, jn, jt, jb = carry
-        jn_list, jt_list, jb_list = [], [], []
-        for k in range(slots):
-            n_x, n_y, rx, ry = snx[k], sny[k], r1x[k], r1y[k]
-            # Bias (position correction) impulse.
-            vbn = -((bvx - ry * bw) * n_x + (bvy + rx * bw) * n_y)
-            jb_new = jnp.maximum(jb[k] + (bias[k] - vbn) * normal_mass[k], 0.0)
-            # Normal and friction impulses.
-            vrx, vry = -(vx - ry * w), -(vy + rx * w)
-            vrn = vrx * n_x + vry * n_y
-            vrt = -vrx * n_y + vry * n_x
-            jn_new = jnp.maximum(jn[k] - (bounce[k] + vrn) * normal_mass[k], 0.0)
-            jt_max = params.friction * jn_new
-            jt_new = jnp.clip(jt[k] - vrt * tangent_mass[k], -jt_max, jt_max)
-            jn_new = jnp.where(used[k], jn_new, jn[k])
-            jt_new = jnp.where(used[k], jt_new, jt[k])
-            jb_new = jnp.where(used[k], jb_new, jb[k])
-            dbn = jb_new - jb[k]
-            bvx, bvy, bw = apply(bvx, bvy, bw, n_x * dbn, n_y * dbn, rx, ry)
-            djn, djt = jn_new - jn[k], jt_new - jt[k]
-            vx, vy, w = apply(vx, vy, w, n_x * djn - n_y * djt, n_y * djn + n_x * djt, rx, ry)
-            jn_list.append(jn_new)
-            jt_list.append(jt_new)
-            jb_list.append(jb_new)
-        return vx, vy, w, bvx, bvy, bw, jnp.stack(jn_list), jnp.stack(jt_list), jnp.stack(jb_list)
+    # 6. Sequential impulses: velocity (normal + friction) and bias (position correction)
+    #    impulses, which do not interact. One loop step solves ONE contact (iteration-major,
+    #    contacts in slot order), so each fused output recomputes only that contact's few
+    #    operations (XLA:CPU fuses every output separately).
+    stacked = jax.lax.optimization_barrier(
+        (jnp.stack(nx), jnp.stack(ny), jnp.stack(bounce), jnp.stack(bias), jnp.stack(used))
+    )
 
-    zero = jnp.zeros((), jnp.float32)
-    carry = (vx, vy, w, zero, zero, zero, jn, jt, jnp.zeros(slots, jnp.float32))
-    vx, vy, w, bvx, bvy, bw, jn, jt, _ = jax.lax.fori_loop(0, params.solver_iterations, iteration, carry)
+    def contact_update(step, carry):
+        vx, vy, w, bvx, bvy, jn, jt, jb = carry
+        k = step % slots
+        n_x, n_y, bounce_k, bias_k, used_k = (a[k] for a in stacked)
+        jn_k, jt_k, jb_k = jn[k], jt[k], jb[k]
+        v_n = vx * n_x + vy * n_y  # -(relative normal velocity)
+        v_t = vy * n_x - vx * n_y + radius * w  # -(relative tangent velocity)
+        jn_new = jnp.maximum(jn_k + (v_n - bounce_k) * mass, 0.0)
+        jt_max = params.friction * jn_new
+        jt_new = jnp.clip(jt_k + v_t * tangent_mass, -jt_max, jt_max)
+        djn = jnp.where(used_k, jn_new - jn_k, 0.0)
+        djt = jnp.where(used_k, jt_new - jt_k, 0.0)
+        jb_new = jnp.maximum(jb_k + (bias_k + bvx * n_x + bvy * n_y) * mass, 0.0)
+        djb = jnp.where(used_k, jb_new - jb_k, 0.0)
+        return (
+            vx - (n_x * djn - n_y * djt) * inv_mass,
+            vy - (n_y * djn + n_x * djt) * inv_mass,
+            w - spin * djt,
+            bvx - n_x * djb * inv_mass,
+            bvy - n_y * djb * inv_mass,
+            jn.at[k].set(jn_k + djn),
+            jt.at[k].set(jt_k + djt),
+            jb.at[k].set(jb_k + djb),
+        )
 
-    # Scatter the slots' accumulated impulses back to their blocks.
-    in_slot = onehot.any(axis=0)
-    normal_impulse = jnp.where(in_slot, jnp.sum(jnp.where(onehot, jn[:, None], 0.0), axis=0), state.normal_impulse)
-    tangent_impulse = jnp.where(in_slot, jnp.sum(jnp.where(onehot, jt[:, None], 0.0), axis=0), state.tangent_impulse)
-    new_age = jnp.where(touching, 0, jnp.minimum(age, NEVER_TOUCHED))
-    return PhysicsState(
-        position=jnp.stack([px, py]),
-        velocity=jnp.stack([vx, vy]),
-        angle=angle,
-        angular_velocity=w,
-        bias_velocity=jnp.stack([bvx, bvy]),
-        bias_angular_velocity=bw,
-        normal_impulse=normal_impulse,
-        tangent_impulse=tangent_impulse,
-        age=new_age,
-        block_active=state.block_active,
+    carry = (vx, vy, w, lane_zero, lane_zero, jnp.stack(slot_jn), jnp.stack(slot_jt), jnp.zeros_like(jnp.stack(slot_jn)))
+    vx, vy, w, bvx, bvy, jn, jt, _ = jax.lax.fori_loop(0, params.solver_iterations * slots, contact_update, carry)
+    bw = lane_zero
+
+    # Write the slots' accumulated impulses back to their blocks; age the rest.
+    jn, jt = jax.lax.optimization_barrier((jn, jt))
+    new_jn, new_jt = s.jn, s.jt
+    for k in range(slots):
+        mine = slot_of_block == k
+        new_jn = jnp.where(mine, jn[k], new_jn)
+        new_jt = jnp.where(mine, jt[k], new_jt)
+    new_age = jnp.where(touching, 0, age)
+    return _Lanes(
+        x=x, y=y, vx=vx, vy=vy, angle=angle, w=w, bvx=bvx, bvy=bvy, bw=bw,
+        jn=new_jn, jt=new_jt, age=new_age, active=s.active,
     )
 
 
-def step_frame(state: PhysicsState, scene: Scene, params: PhysicsParams) -> PhysicsState:
-    """Advance one frame of `params.dt` seconds (`params.substeps` Chipmunk steps)."""
+def _to_lanes(state: PhysicsState) -> _Lanes:
+    """Per-scene state with trailing lane axes -> kernel state. position etc. are (2, lanes)."""
+    return _Lanes(
+        x=state.position[0], y=state.position[1],
+        vx=state.velocity[0], vy=state.velocity[1],
+        angle=state.angle, w=state.angular_velocity,
+        bvx=state.bias_velocity[0], bvy=state.bias_velocity[1], bw=state.bias_angular_velocity,
+        jn=state.normal_impulse, jt=state.tangent_impulse, age=state.age, active=state.block_active,
+    )
+
+
+def _from_lanes(s: _Lanes) -> PhysicsState:
+    return PhysicsState(
+        position=jnp.stack([s.x, s.y]), velocity=jnp.stack([s.vx, s.vy]),
+        angle=s.angle, angular_velocity=s.w,
+        bias_velocity=jnp.stack([s.bvx, s.bvy]), bias_angular_velocity=s.bw,
+        normal_impulse=s.jn, tangent_impulse=s.jt, age=s.age, block_active=s.active,
+    )
+
+
+LANE_CHUNK = 1024
+"""Scenes simulated together in one pass of the frame loop. A batch larger than this is cut
+into chunks that each run all their frames before the next chunk starts, so a chunk's state
+stays in cache (XLA:CPU streams every fused operation through memory)."""
+
+
+def _frames_lanes(state, scene, params, max_frames, frame_budget, floor_y):
+    """Run up to `max_frames` frames on leaves with trailing lane axes; see `run_frames`."""
+    lanes = _to_lanes(state)
+    scene_lanes = _scene_lanes(scene.block_a, scene.block_b, scene.ball_radius)
     dt = jnp.float32(params.dt) / params.substeps
-    for _ in range(params.substeps):
-        state = _solve_step(state, scene, params, dt)
-    return state
+
+    def frame(i, carry):
+        s, frames_run = carry
+        running = (i < frame_budget) & (s.y <= floor_y)
+        new = s
+        for _ in range(params.substeps):
+            new = _chipmunk_step(new, scene_lanes, params, dt)
+        # Freeze the ball of a stopped scene. Its contact cache keeps being recomputed from the
+        # frozen ball (cheaper than selecting (N, lanes) arrays every frame); it is not
+        # observable and a stopped scene's episode is over.
+        ball = ("x", "y", "vx", "vy", "angle", "w", "bvx", "bvy", "bw")
+        s = new.replace(**{f: jnp.where(running, getattr(new, f), getattr(s, f)) for f in ball})
+        return s, frames_run + running.astype(jnp.int32)
+
+    carry = (lanes, jnp.zeros(lanes.x.shape, jnp.int32))
+    if max_frames == 1:
+        lanes, frames_run = frame(0, carry)
+    else:
+        lanes, frames_run = jax.lax.fori_loop(0, max_frames, frame, carry)
+    return _from_lanes(lanes), frames_run
 
 
-def step_frames(state: PhysicsState, scene: Scene, params: PhysicsParams, num_frames: int) -> PhysicsState:
-    """Advance `num_frames` (static) frames."""
-    return jax.lax.fori_loop(0, num_frames, lambda _, s: step_frame(s, scene, params), state)
+def _chunked(fn, args, lanes: int):
+    """Apply lane-wise `fn` to `args` (leaves with `lanes` trailing lanes) chunk by chunk."""
+    if lanes <= LANE_CHUNK:
+        return fn(*args)
+    n_chunks = -(-lanes // LANE_CHUNK)
+    padded = n_chunks * LANE_CHUNK
+
+    def split(x):
+        x = jnp.concatenate([x, jnp.broadcast_to(x[..., :1], x.shape[:-1] + (padded - lanes,))], axis=-1)
+        return jnp.moveaxis(x.reshape(x.shape[:-1] + (n_chunks, LANE_CHUNK)), -2, 0)
+
+    def join(x):
+        x = jnp.moveaxis(x, 0, -2)
+        return x.reshape(x.shape[:-2] + (padded,))[..., :lanes]
+
+    out = jax.lax.map(lambda chunk: fn(*chunk), jax.tree.map(split, args))
+    return jax.tree.map(join, out)
+
+
+@functools.lru_cache(maxsize=None)
+def _batchable_frames(static: tuple, max_frames: int):
+    """A custom-vmap `run_frames` for the given static solver settings and frame count."""
+    iterations, substeps, slots, persistence = static
+
+    def with_static(params):
+        return params.replace(solver_iterations=iterations, substeps=substeps, contact_slots=slots,
+                              persistence=persistence)
+
+    @jax.custom_batching.custom_vmap
+    def frames(state, scene, params, frame_budget, floor_y):
+        return _frames_lanes(state, scene, with_static(params), max_frames, frame_budget, floor_y)
+
+    @frames.def_vmap
+    def frames_batched(axis_size, in_batched, state, scene, params, frame_budget, floor_y):
+        # Move the batch axis to the end of every leaf (broadcasting unbatched ones), so each
+        # lane-wise operation runs over one contiguous vector of scenes.
+        def lanes(x, batched):
+            x = jnp.asarray(x)
+            if batched:
+                return jnp.moveaxis(x, 0, -1)
+            return jnp.broadcast_to(x[..., None], x.shape + (axis_size,))
+
+        args = (state, scene, params, frame_budget, floor_y)
+        args = jax.tree.map(lanes, args, tuple(in_batched))
+
+        def run(state, scene, params, frame_budget, floor_y):
+            return _frames_lanes(state, scene, with_static(params), max_frames, frame_budget, floor_y)
+
+        out = _chunked(run, args, axis_size)
+        out = jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return frames
+
+
+def run_frames(
+    state: PhysicsState,
+    scene: Scene,
+    params: PhysicsParams,
+    max_frames: int,
+    frame_budget: jnp.ndarray | int | None = None,
+    floor_y: jnp.ndarray | float | None = None,
+) -> tuple[PhysicsState, jnp.ndarray]:
+    """Advance up to `max_frames` (static) frames of `params.dt` s, each of `params.substeps`
+    Chipmunk steps; batch with `jax.vmap`.
+
+    The scene stops early (its ball frozen) after `frame_budget` frames (traced int, default
+    `max_frames`) or once a frame ends with the ball centre below `floor_y` (y > floor_y; a
+    ball already below does not move; default: never). The contact cache of a stopped scene is
+    not meaningful (a stopped scene's episode is over). Returns the state and the number of
+    frames run (int32).
+    """
+    static = (params.solver_iterations, params.substeps, params.contact_slots, params.persistence)
+    budget = jnp.asarray(max_frames if frame_budget is None else frame_budget, jnp.int32)
+    floor = jnp.asarray(jnp.inf if floor_y is None else floor_y, jnp.float32)
+    return _batchable_frames(static, int(max_frames))(state, scene, params, budget, floor)
+
+
+def step_frames(state: PhysicsState, scene: Scene, params: PhysicsParams, num_frames: int = 1) -> PhysicsState:
+    """Advance exactly `num_frames` (static) frames."""
+    return run_frames(state, scene, params, num_frames)[0]
+
+
+def step_frame(state: PhysicsState, scene: Scene, params: PhysicsParams) -> PhysicsState:
+    """Advance one frame."""
+    return step_frames(state, scene, params, 1)
 
 
 def eliminate(state: PhysicsState, block: jnp.ndarray) -> PhysicsState:
