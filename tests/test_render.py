@@ -29,7 +29,12 @@ from vsfl.physics.pymunk_backend import PymunkGame
 
 REFERENCE_PNG = Path(__file__).parent / "data" / "hole_hard_reference.png"
 WHITE, GRAY, BLACK, BLUE, RED = (
-    C.BACKGROUND_COLOUR, C.ELIMINABLE_COLOUR, C.FIXED_COLOUR, C.DYNAMIC_COLOUR, C.BALL_COLOUR)
+    C.BACKGROUND_COLOUR,
+    C.ELIMINABLE_COLOUR,
+    C.FIXED_COLOUR,
+    C.DYNAMIC_COLOUR,
+    C.BALL_COLOUR,
+)
 ANGLE_LINE, PURPLE = C.BALL_ANGLE_LINE_COLOUR, C.CONSTRAINT_COLOUR
 SHEET_BACKGROUND = (236, 236, 236)
 
@@ -96,7 +101,10 @@ def test_capsule_geometry_of_a_horizontal_block():
 def test_dynamic_block_is_blue_and_drawn_under_static_ones():
     level = Level(
         blocks=(((100.0, 300.0), (300.0, 300.0)), ((200.0, 250.0), (200.0, 350.0))),
-        balls=((500.0, 100.0, 15.0),), eli=(0, 0, 0), dynamic=(1, 0, 1))
+        balls=((500.0, 100.0, 15.0),),
+        eli=(0, 0, 0),
+        dynamic=(1, 0, 1),
+    )
     image = render_level(level)
     assert at(image, 150, 300) == BLUE
     assert at(image, 200, 300) == BLACK  # the crossing static block is drawn on top (pymunk's order)
@@ -187,7 +195,8 @@ def test_size_scales_the_world():
 # ----------------------------------------------------------------------------- frames and GIFs
 def test_frame_coercion():
     assert Frame.coerce({"balls": [[1, 2, 3]], "removed": [1], "caption": "x"}) == Frame(
-        balls=((1, 2, 3),), removed=frozenset({1}), caption="x")
+        balls=((1, 2, 3),), removed=frozenset({1}), caption="x"
+    )
     assert Frame.coerce(([(1, 2, 3)], [0])) == Frame(balls=((1, 2, 3),), removed=frozenset({0}))
     with pytest.raises(ValueError, match="unknown key 'ball'"):
         Frame.coerce({"ball": []})
@@ -314,7 +323,7 @@ def pygame_picture(game: PymunkGame, level: Level) -> np.ndarray:
     import pygame
     import pymunk.pygame_util
 
-    for body, slot in zip(game.space.bodies, game.slots):
+    for body, slot in zip(game.space.bodies, game.slots, strict=True):
         for shape in body.shapes:
             if slot >= level.num_blocks:
                 shape.color = (*RED, 255)

@@ -18,12 +18,15 @@ coordinates (Python's `round`).
 
 Draw order is pymunk's: moving shapes (balls, dynamic blocks) first, then static blocks in
 config order, then joints and springs; a static block therefore hides a ball that overlaps it.
+pymunk's contact-point marks (the red-orange ticks I-PHYRE shows where shapes touch) are solver
+state, not part of the scene, and are not drawn.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import itertools
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -52,8 +55,23 @@ DOT_RADIUS = 5.0
 # Chipmunk's zig-zag for a damped spring (cpSpaceDebugDraw's spring_verts, float32 literals):
 # x runs 0..1 along the spring, y is the sideways offset in pixels.
 _SPRING_VERTS = np.array(
-    [(0.00, 0.0), (0.20, 0.0), (0.25, 3.0), (0.30, -6.0), (0.35, 6.0), (0.40, -6.0), (0.45, 6.0), (0.50, -6.0),
-     (0.55, 6.0), (0.60, -6.0), (0.65, 6.0), (0.70, -3.0), (0.75, 6.0), (0.80, 0.0), (1.00, 0.0)],
+    [
+        (0.00, 0.0),
+        (0.20, 0.0),
+        (0.25, 3.0),
+        (0.30, -6.0),
+        (0.35, 6.0),
+        (0.40, -6.0),
+        (0.45, 6.0),
+        (0.50, -6.0),
+        (0.55, 6.0),
+        (0.60, -6.0),
+        (0.65, 6.0),
+        (0.70, -3.0),
+        (0.75, 6.0),
+        (0.80, 0.0),
+        (1.00, 0.0),
+    ],
     dtype=np.float32,
 ).astype(np.float64)
 
@@ -136,9 +154,16 @@ class _Canvas:
         half = width // 2
         across_x = abs(x1 - x2) <= abs(y1 - y2)
         if across_x:
-            if max(x1, x2) + half < 0 or min(x1, x2) - half >= self.width or max(y1, y2) < 0 or min(y1, y2) >= self.height:
+            if (
+                max(x1, x2) + half < 0
+                or min(x1, x2) - half >= self.width
+                or max(y1, y2) < 0
+                or min(y1, y2) >= self.height
+            ):
                 return
-        elif max(x1, x2) < 0 or min(x1, x2) >= self.width or max(y1, y2) + half < 0 or min(y1, y2) - half >= self.height:
+        elif (
+            max(x1, x2) < 0 or min(x1, x2) >= self.width or max(y1, y2) + half < 0 or min(y1, y2) - half >= self.height
+        ):
             return
         dx, sx = abs(x2 - x1), (1 if x1 < x2 else -1)
         dy, sy = abs(y2 - y1), (1 if y1 < y2 else -1)
@@ -362,8 +387,8 @@ class _Painter:
             return
         inv = 1.0 / length
         # Chipmunk's rotation: along-axis scaled by the length, sideways axis by 1 px.
-        points = [(u * dx - v * dy * inv + a[0], u * dy + v * dx * inv + a[1]) for u, v in _SPRING_VERTS]
-        for p, q in zip(points, points[1:]):
+        points = [(u * dx + v * (-dy * inv) + a[0], u * dy + v * (dx * inv) + a[1]) for u, v in _SPRING_VERTS]
+        for p, q in itertools.pairwise(points):
             self.thin_segment(p, q)
 
 
@@ -401,8 +426,12 @@ class Frame:
             )
         if isinstance(value, Sequence) and 2 <= len(value) <= 3:
             caption = value[2] if len(value) == 3 else None
-            return cls(balls=tuple(tuple(b) for b in value[0]), removed=frozenset(int(i) for i in value[1]), caption=caption)
-        raise ValueError(f"frame: expected a Frame, a mapping or (balls, removed[, caption]), got {type(value).__name__}")
+            return cls(
+                balls=tuple(tuple(b) for b in value[0]), removed=frozenset(int(i) for i in value[1]), caption=caption
+            )
+        raise ValueError(
+            f"frame: expected a Frame, a mapping or (balls, removed[, caption]), got {type(value).__name__}"
+        )
 
 
 def render_level(
@@ -433,7 +462,7 @@ def render_level(
     n_blocks = level.num_blocks
     dynamic = [i < len(level.dynamic) and level.dynamic[i] == 1 for i in range(n_blocks)]
     eliminable = [i < len(level.eli) and level.eli[i] == 1 for i in range(n_blocks)]
-    for (x, y, angle), (_, _, radius) in zip(balls, level.balls):
+    for (x, y, angle), (_, _, radius) in zip(balls, level.balls, strict=True):
         painter.ball(x, y, angle, radius)
     if block_states is None:
         # pymunk places a block's body at its centre and its end points relative to it, so it
@@ -491,8 +520,11 @@ def _checked_balls(level: Level, ball_states: Sequence[Sequence[float]] | None) 
 
 
 def _checked_blocks(level: Level, block_states: Sequence[Block] | None) -> list[Block]:
-    blocks = list(level.blocks) if block_states is None else [((float(a[0]), float(a[1])), (float(b[0]), float(b[1])))
-                                                             for a, b in block_states]
+    blocks = (
+        list(level.blocks)
+        if block_states is None
+        else [((float(a[0]), float(a[1])), (float(b[0]), float(b[1]))) for a, b in block_states]
+    )
     if len(blocks) != level.num_blocks:
         raise UserError(f"render: {len(blocks)} block states for a level with {level.num_blocks} blocks")
     for i, (a, b) in enumerate(blocks):
@@ -508,8 +540,14 @@ def render_frame(level: Level, frame: Frame | Mapping[str, Any], size: int = 600
     if frame.caption:
         draw = ImageDraw.Draw(image)
         # A white outline keeps the caption readable over a black block.
-        draw.text((max(2, size // 100), max(1, size // 150)), frame.caption, fill=CAPTION_COLOUR,
-                  font=_font(max(8, size // 25)), stroke_width=max(1, size // 200), stroke_fill=C.BACKGROUND_COLOUR)
+        draw.text(
+            (max(2, size // 100), max(1, size // 150)),
+            frame.caption,
+            fill=CAPTION_COLOUR,
+            font=_font(max(8, size // 25)),
+            stroke_width=max(1, size // 200),
+            stroke_fill=C.BACKGROUND_COLOUR,
+        )
     return image
 
 
@@ -567,8 +605,7 @@ def render_rollout_gif(
     partial = path.with_name(path.name + ".partial")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        pictures[0].save(partial, format="GIF", save_all=True, append_images=pictures[1:], duration=durations,
-                         loop=0)
+        pictures[0].save(partial, format="GIF", save_all=True, append_images=pictures[1:], duration=durations, loop=0)
         partial.replace(path)
     except OSError as exc:
         with contextlib.suppress(OSError):
@@ -584,7 +621,9 @@ def frame_of_pymunk_game(game: Any, level: Level, caption: str | None = None) ->
     n_blocks = level.num_blocks
     present = {slot for slot in game.slots if slot < n_blocks}
     blocks = tuple(
-        ((float(rows[i][0]), float(rows[i][1])), (float(rows[i][2]), float(rows[i][3]))) if i in present else level.blocks[i]
+        ((float(rows[i][0]), float(rows[i][1])), (float(rows[i][2]), float(rows[i][3])))
+        if i in present
+        else level.blocks[i]
         for i in range(n_blocks)
     )
     balls = tuple((float(s[0]), float(s[1]), float(s[4])) for s in game.ball_state())
@@ -653,8 +692,14 @@ def _gif_palette() -> Image.Image:
     """A "P" image whose palette holds the game's colours, blends of the constraint colour and
     gray levels for anti-aliased lines and text, so frames quantise without dithering."""
     colours: list[Colour] = [
-        C.BACKGROUND_COLOUR, C.ELIMINABLE_COLOUR, C.FIXED_COLOUR, C.DYNAMIC_COLOUR, C.BALL_COLOUR,
-        C.BALL_ANGLE_LINE_COLOUR, C.CONSTRAINT_COLOUR, CAPTION_COLOUR,
+        C.BACKGROUND_COLOUR,
+        C.ELIMINABLE_COLOUR,
+        C.FIXED_COLOUR,
+        C.DYNAMIC_COLOUR,
+        C.BALL_COLOUR,
+        C.BALL_ANGLE_LINE_COLOUR,
+        C.CONSTRAINT_COLOUR,
+        CAPTION_COLOUR,
     ]
     for t in np.linspace(0.125, 0.875, 7):
         colours.append(tuple(int(round(255 + t * (c - 255))) for c in C.CONSTRAINT_COLOUR))  # type: ignore[arg-type]

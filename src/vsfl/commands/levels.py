@@ -1,0 +1,123 @@
+"""`vsfl validate` and `vsfl render`: check level files, draw them.
+
+Forms other tools rely on:
+
+    vsfl validate LEVEL.json ...     "<file>: ok" per valid file, else one line per problem,
+                                     "<file>: <field>: <what is wrong>"; exit 0 when all are
+                                     valid, 1 otherwise (never a traceback)
+    vsfl render LEVEL.json -o OUT.png  the level drawn as I-PHYRE draws it; bad input is one
+                                     line on stderr and exit 2
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from vsfl.errors import UserError
+from vsfl.game.level import Level, LevelFormatError, LevelProblem
+
+VALIDATE_FAILED = 1
+"""`vsfl validate`'s exit code when any file has a problem."""
+
+
+def read_level(path: Path) -> Level:
+    """Read a level file without validating it.
+
+    Raises `UserError` whose message is ``"<path>: <field>: <what is wrong>"``: the field is
+    ``file`` when the file cannot be read, ``json`` when it is not JSON (with line and column),
+    else the level field that has the wrong type or structure.
+    """
+    return _parse(path, _read_text(path))
+
+
+def _read_text(path: Path) -> str:
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise UserError(f"{path}: file: no such file") from None
+    except IsADirectoryError:
+        raise UserError(f"{path}: file: is a directory, not a level file") from None
+    except OSError as exc:
+        raise UserError(f"{path}: file: cannot be read ({exc.strerror or exc})") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise UserError(f"{path}: file: not UTF-8 text (byte {exc.start})") from None
+
+
+def _parse(path: Path, text: str) -> Level:
+    try:
+        return Level.from_json(text)
+    except LevelFormatError as exc:
+        raise UserError(f"{path}: {exc}") from None
+    except RecursionError:
+        raise UserError(f"{path}: json: nested too deeply to be a level") from None
+    except (TypeError, ValueError, IndexError, KeyError, AttributeError) as exc:
+        # The parser should name every structural problem itself; this keeps a parser gap
+        # from ever showing the user a traceback.
+        raise UserError(f"{path}: level: cannot be read ({type(exc).__name__}: {exc})") from None
+
+
+def level_problems(path: Path) -> list[str]:
+    """Every problem with the level file at `path`, one ``"<path>: <field>: <what>"`` line
+    each; empty when the file holds a valid level."""
+    try:
+        level = read_level(path)
+    except UserError as exc:
+        return [str(exc)]
+    problems: list[LevelProblem] = level.validate()
+    return [f"{path}: {problem.field}: {problem.message}" for problem in problems]
+
+
+def validate(
+    files: Annotated[list[Path], typer.Argument(metavar="LEVEL.json", help="Level files to check.")],
+) -> None:
+    """Check level files; exit 1 if any is invalid.
+
+    Prints "<file>: ok" for each valid file, else one line per problem:
+    "<file>: <field>: <what is wrong>".
+    """
+    failed = False
+    for path in files:
+        lines = level_problems(path)
+        if lines:
+            failed = True
+            for line in lines:
+                typer.echo(line)
+        else:
+            typer.echo(f"{path}: ok")
+    if failed:
+        raise typer.Exit(VALIDATE_FAILED)
+
+
+def render(
+    level_file: Annotated[Path, typer.Argument(metavar="LEVEL.json", help="The level to draw.")],
+    output: Annotated[
+        Path | None, typer.Option("--output", "-o", help="PNG to write (default: the level file with .png).")
+    ] = None,
+    size: Annotated[int, typer.Option(min=1, max=4096, help="Side of the picture in pixels.")] = 600,
+) -> None:
+    """Draw a level as a PNG, in I-PHYRE's picture and colours.
+
+    White background, eliminable blocks gray, fixed blocks black, dynamic blocks blue, balls
+    red, joints and springs purple. A bad or invalid level is one line on stderr, exit 2.
+    """
+    from vsfl.game.render import render_level, save_png
+
+    level = read_level(level_file)
+    problems = level.validate()
+    if problems:
+        raise UserError(f"{level_file}: " + "; ".join(str(p) for p in problems))
+    output = output if output is not None else level_file.with_suffix(".png")
+    if output.suffix.lower() != ".png":
+        raise UserError(f"{output}: the picture is written as PNG; give a file name ending in .png")
+    save_png(render_level(level, size=size), output)
+    typer.echo(f"wrote {output} ({size} x {size} px)")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("validate")(validate)
+    app.command("render")(render)
