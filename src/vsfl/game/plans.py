@@ -1,0 +1,182 @@
+"""Click plans: a list of ``[time_s, block_index]`` clicks, simulated frame by frame.
+
+A click at ``time_s`` is applied on physics frame ``round(time_s * fps)`` (frame 0 is the first
+step), before that frame is stepped; it clicks the centre of block ``block_index`` (an index
+into the level's ``block`` list) with I-PHYRE's elimination rule. A plan is simulated for the
+15 s time limit or until the ball is below y = 600.
+
+`PlanResult` carries the solve time (the end of the frame on which every ball is below the
+bottom) and the ball centre at t = 1, 2, 3 and 5 s (None once solved).
+
+Two backends: `simulate_plans_jax` (one ball, static blocks; many plans as one batch) and
+`simulate_plan_pymunk` (the reference; any level).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vsfl import constants as C
+from vsfl.errors import UserError
+from vsfl.game import rules
+from vsfl.game.level import Level
+from vsfl.game.level_arrays import LevelArrays, UnsupportedLevel, from_level
+from vsfl.physics import jax_sim
+from vsfl.physics.pymunk_backend import PymunkGame
+
+REPORT_TIMES_S = (1, 2, 3, 5)
+"""Times at which results report the ball centre."""
+
+Plan = Sequence[Sequence[float]]
+
+
+@dataclasses.dataclass(frozen=True)
+class PlanResult:
+    solved: bool
+    time_s: float | None
+    ball_xy: dict[str, list[float] | None]
+
+    def to_json(self) -> dict:
+        return {"solved": self.solved, "time_s": self.time_s, "ball_xy": self.ball_xy}
+
+
+def parse_plan(level: Level, plan: object, fps: int = C.PHYSICS_FPS) -> list[tuple[int, int]]:
+    """Check a plan against `level` and turn it into sorted (frame, block_index) pairs.
+
+    Raises `UserError` (one line) for a malformed plan, an unknown block, a block that is not
+    eliminable, a negative or non-finite time, or a time past the limit.
+    """
+    if not isinstance(plan, (list, tuple)):
+        raise UserError(f"plan: expected a list of [time_s, block_index] pairs, got {type(plan).__name__}")
+    clicks = []
+    for i, click in enumerate(plan):
+        if not isinstance(click, (list, tuple)) or len(click) != 2:
+            raise UserError(f"plan[{i}]: expected [time_s, block_index], got {click!r}")
+        time_s, block = click
+        if isinstance(time_s, bool) or not isinstance(time_s, (int, float)) or not math.isfinite(time_s):
+            raise UserError(f"plan[{i}]: time {time_s!r} is not a finite number of seconds")
+        if time_s < 0:
+            raise UserError(f"plan[{i}]: time {time_s:g} s is negative")
+        if time_s > C.TIME_LIMIT_S:
+            raise UserError(f"plan[{i}]: time {time_s:g} s is past the {C.TIME_LIMIT_S:g} s limit")
+        if isinstance(block, bool) or not isinstance(block, int) and not (isinstance(block, float) and block.is_integer()):
+            raise UserError(f"plan[{i}]: block index {block!r} is not an integer")
+        block = int(block)
+        if not 0 <= block < level.num_blocks:
+            raise UserError(f"plan[{i}]: unknown block {block} (the level has blocks 0..{level.num_blocks - 1})")
+        if level.eli[block] != 1:
+            raise UserError(f"plan[{i}]: block {block} is fixed (not eliminable)")
+        clicks.append((int(round(time_s * fps)), block))
+    return sorted(clicks)
+
+
+def _result(solve_frame: int | None, positions: dict[int, np.ndarray], fps: int) -> PlanResult:
+    ball_xy: dict[str, list[float] | None] = {}
+    for t in REPORT_TIMES_S:
+        frame = t * fps
+        if solve_frame is not None and solve_frame <= frame:
+            ball_xy[str(t)] = None
+        else:
+            ball_xy[str(t)] = [round(float(v), 3) for v in positions[frame]]
+    time_s = None if solve_frame is None else round(solve_frame / fps, 6)
+    return PlanResult(solved=solve_frame is not None, time_s=time_s, ball_xy=ball_xy)
+
+
+# ------------------------------------------------------------------------------------- pymunk
+def simulate_plan_pymunk(level: Level, plan: Plan, fps: int = C.PHYSICS_FPS) -> PlanResult:
+    """The reference: the plan on `PymunkGame` (any valid level), frame by frame."""
+    level.check()
+    clicks = parse_plan(level, plan, fps)
+    game = PymunkGame(level.blocks, level.balls, level.eli, level.dynamic, level.joints, level.springs, fps)
+    by_frame: dict[int, list[int]] = {}
+    for frame, block in clicks:
+        by_frame.setdefault(frame, []).append(block)
+    positions: dict[int, np.ndarray] = {}
+    max_frames = int(round(C.TIME_LIMIT_S * fps))
+    for frame in range(max_frames):
+        for block in by_frame.get(frame, [])[:-1]:
+            game.click(level.block_centre(block))
+        last = by_frame.get(frame, [])
+        game.step(level.block_centre(last[-1]) if last else None)
+        positions[frame + 1] = game.ball_positions()[0]
+        if game.solved():
+            return _result(frame + 1, positions, fps)
+    return _result(None, positions, fps)
+
+
+# ------------------------------------------------------------------------------------- jax
+@functools.partial(jax.jit, static_argnames=("max_frames", "fps", "solver_iterations", "contact_slots"))
+def _simulate_batch(levels: LevelArrays, click_frames, click_blocks, max_frames, fps, solver_iterations, contact_slots):
+    """levels: batched LevelArrays (P); click_frames/click_blocks: (P, M) int32, -1 = none.
+    Returns solve frame (P,) (-1 if unsolved) and ball positions (P, len(REPORT_TIMES_S), 2)."""
+    params = jax_sim.PhysicsParams(dt=1.0 / fps, solver_iterations=solver_iterations, contact_slots=contact_slots)
+    report = jnp.array([t * fps for t in REPORT_TIMES_S], jnp.int32)
+
+    def one(level, frames, blocks):
+        scene = jax_sim.Scene(level.block_a, level.block_b, level.ball[2])
+        centres = rules.block_centres(level)
+        state = jax_sim.initial_state(level.ball[:2], level.block_exists)
+
+        def frame_step(carry, f):
+            state, solve_frame, reported = carry
+            for m in range(frames.shape[0]):
+                click = (frames[m] == f) & (blocks[m] >= 0)
+                point = jnp.where(click, centres[jnp.maximum(blocks[m], 0)], 0.0)
+                removed = rules.clicked_block(level, state.block_active, point)
+                state = jax_sim.eliminate(state, removed)
+            state, _ = jax_sim.run_frames(state, scene, params, 1, floor_y=C.WORLD_SIZE)
+            now_solved = rules.solved(state.position) & (solve_frame < 0)
+            solve_frame = jnp.where(now_solved, f + 1, solve_frame)
+            reported = jnp.where((report == f + 1)[:, None], state.position[None, :], reported)
+            return (state, solve_frame, reported), None
+
+        init = (state, jnp.int32(-1), jnp.zeros((len(REPORT_TIMES_S), 2), jnp.float32))
+        (state, solve_frame, reported), _ = jax.lax.scan(frame_step, init, jnp.arange(max_frames, dtype=jnp.int32))
+        return solve_frame, reported
+
+    return jax.vmap(one)(levels, click_frames, click_blocks)
+
+
+def simulate_plans_jax(
+    level: Level | Sequence[Level],
+    plans: Sequence[Plan],
+    fps: int = C.PHYSICS_FPS,
+    solver_iterations: int = C.SOLVER_ITERATIONS,
+    contact_slots: int = 3,
+) -> list[PlanResult]:
+    """Simulate many plans as one batch on the JAX backend. `level` is one level for all
+    plans or one level per plan. Raises `UserError` when the backend cannot run a level."""
+    levels = [level] * len(plans) if isinstance(level, Level) else list(level)
+    if len(levels) != len(plans):
+        raise ValueError(f"{len(levels)} levels for {len(plans)} plans")
+    if not plans:
+        return []
+    parsed = [parse_plan(lv, plan, fps) for lv, plan in zip(levels, plans)]
+    try:
+        arrays = [from_level(lv) for lv in levels]
+    except UnsupportedLevel as exc:
+        raise UserError(str(exc)) from None
+    width = max(1, max(len(p) for p in parsed))
+    frames = np.full((len(plans), width), -1, np.int32)
+    blocks = np.full((len(plans), width), -1, np.int32)
+    for i, clicks in enumerate(parsed):
+        for m, (f, b) in enumerate(clicks):
+            frames[i, m], blocks[i, m] = f, b
+    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *arrays)
+    max_frames = int(round(C.TIME_LIMIT_S * fps))
+    solve, reported = _simulate_batch(
+        batch, jnp.asarray(frames), jnp.asarray(blocks), max_frames, fps, solver_iterations, contact_slots
+    )
+    solve, reported = np.asarray(solve), np.asarray(reported)
+    results = []
+    for i in range(len(plans)):
+        positions = {t * fps: reported[i, j] for j, t in enumerate(REPORT_TIMES_S)}
+        results.append(_result(int(solve[i]) if solve[i] >= 0 else None, positions, fps))
+    return results
