@@ -273,6 +273,28 @@ def test_gif_keeps_the_last_frame_and_checks_its_input(tmp_path):
         render_rollout_gif(template(), frames, tmp_path / "c.gif", fps=0)
 
 
+def test_frames_of_jax_env_states():
+    jax = pytest.importorskip("jax")
+    from vsfl.game import env
+    from vsfl.game.level_arrays import from_level
+    from vsfl.game.render import frame_of_env_state
+
+    level = template()
+    params = env.EnvParams()
+    _, state = env.reset_to_level(jax.random.PRNGKey(0), from_level(level), params)
+    start = frame_of_env_state(state, level, caption="start")
+    assert start.balls == ((120.0, 120.0, 0.0),) and start.removed == frozenset() and start.caption == "start"
+    _, state, *_ = env.step(jax.random.PRNGKey(1), state, np.int32(2), params)  # action 2 clicks block 1
+    after = frame_of_env_state(state, level)
+    assert after.removed == frozenset({1})
+    x, y = (float(v) for v in np.asarray(state.physics.position))
+    assert after.balls[0][:2] == (x, y)
+    assert at(render_frame(level, after), 160, 115) == WHITE  # the stopper is gone from the picture
+    batched = jax.tree.map(lambda leaf: np.stack([leaf, leaf]), state)
+    with pytest.raises(UserError, match="one unbatched env state"):
+        frame_of_env_state(batched, level)
+
+
 # ----------------------------------------------------------------------------- sheets and files
 def test_contact_sheet_layout_and_tiles():
     levels = [template(), template().replace(eli=(0,) * 9)] * 2 + [template()]

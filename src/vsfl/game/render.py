@@ -630,6 +630,23 @@ def frame_of_pymunk_game(game: Any, level: Level, caption: str | None = None) ->
     return Frame(balls=balls, removed=frozenset(set(range(n_blocks)) - present), blocks=blocks, caption=caption)
 
 
+def frame_of_env_state(state: Any, level: Level, caption: str | None = None) -> Frame:
+    """The `Frame` of one (unbatched) `vsfl.game.env.EnvState` of `level`: the ball at
+    ``state.physics.position`` and ``state.physics.angle``, and as removed every block of
+    `level` whose ``state.physics.block_active`` slot is False. Pull one lane out of a batch
+    first (``jax.tree.map(lambda x: x[i], states)``)."""
+    position = np.asarray(state.physics.position, dtype=np.float64)
+    angle = np.asarray(state.physics.angle, dtype=np.float64)
+    active = np.asarray(state.physics.block_active, dtype=bool)
+    if position.shape != (2,) or angle.shape != () or active.ndim != 1 or active.shape[0] < level.num_blocks:
+        raise UserError(
+            f"render: expected one unbatched env state of a level with {level.num_blocks} blocks, "
+            f"got position {position.shape}, angle {angle.shape}, block_active {active.shape}"
+        )
+    removed = frozenset(i for i in range(level.num_blocks) if not active[i])
+    return Frame(balls=((float(position[0]), float(position[1]), float(angle)),), removed=removed, caption=caption)
+
+
 # ============================================================================ many levels
 def contact_sheet(
     levels: Sequence[Level],
