@@ -82,6 +82,21 @@ def test_sampling_resets_the_drawn_slot_staleness():
     assert staleness[slots[1]] == 0
 
 
+def test_each_draw_uses_the_distribution_left_by_the_previous_draws():
+    buf = filled_buffer([0.1, 0.5, 0.3, 0.9])
+    key = jax.random.key(7)
+    after, slots = B.sample_replay(buf, key, 5, 0.3, 0.5)
+    by_hand = buf
+    for i, draw_key in enumerate(jax.random.split(key, 5)):
+        p = B.replay_distribution(by_hand, 0.3, 0.5)
+        slot = int(jax.random.choice(draw_key, 4, p=p))
+        assert slot == int(slots[i])
+        counter = by_hand.counter + 1
+        by_hand = by_hand.replace(counter=counter, timestamps=by_hand.timestamps.at[slot].set(counter))
+    np.testing.assert_array_equal(after.timestamps, by_hand.timestamps)
+    assert int(after.counter) == 9
+
+
 def test_sampling_follows_the_score_distribution_without_staleness():
     buf = filled_buffer([0.1, 0.5, 0.3, 0.9])
     expected = np.asarray(B.replay_distribution(buf, 0.3, 0.0))

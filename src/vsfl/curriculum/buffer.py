@@ -184,8 +184,13 @@ def sample_replay(buffer: LevelBuffer, key: jnp.ndarray, num: int, temperature: 
 
     Returns (buffer, slots i32[num]). Take the levels with `take_levels(buffer.levels, slots)`."""
 
+    # Scores do not change while drawing: rank once, update only the staleness part per draw.
+    p_score = rank_weights(buffer.scores, buffer.filled, temperature)
+    uniform = jnp.full_like(p_score, 1.0 / p_score.shape[0])
+
     def draw(buf, draw_key):
-        p = replay_distribution(buf, temperature, staleness_coef)
+        p_stale = staleness_weights(buf.timestamps, buf.filled, buf.counter)
+        p = jnp.where(buf.filled.any(), (1.0 - staleness_coef) * p_score + staleness_coef * p_stale, uniform)
         slot = jax.random.choice(draw_key, p.shape[0], p=p).astype(jnp.int32)
         counter = buf.counter + 1
         return buf.replace(counter=counter, timestamps=buf.timestamps.at[slot].set(counter)), slot

@@ -63,8 +63,10 @@ def switch_with_metrics(index: jnp.ndarray, branches: Sequence[Callable], *opera
     def padded(branch):
         def run(*ops):
             *rest, metrics = branch(*ops)
-            full = {k: (jnp.asarray(metrics[k]).astype(s.dtype) if k in metrics else jnp.full(s.shape, jnp.nan, s.dtype))
-                    for k, s in specs.items()}
+            full = {
+                k: jnp.asarray(metrics[k]).astype(s.dtype) if k in metrics else jnp.full(s.shape, jnp.nan, s.dtype)
+                for k, s in specs.items()
+            }
             return (*rest, full)
 
         return run

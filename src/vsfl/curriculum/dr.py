@@ -31,7 +31,8 @@ def make_dr(config: DRConfig, level_source: LevelSource, name: str = "dr") -> Cu
         level_key, rollout_key = jax.random.split(key)
         levels = sample_levels(level_source, level_key, callbacks.num_envs)
         resample = level_source if config.resample_per_episode else None
-        runner, scores, rollout_metrics = callbacks.rollout_and_score(runner, rollout_key, levels, True, resample=resample)
+        runner, scores, rollout_metrics = callbacks.rollout_and_score(runner, rollout_key, levels, True,
+                                                                      resample=resample)
         metrics = {**rollout_metrics, **training_metrics(scores)}
         return DRState(iteration=state.iteration + 1), runner, metrics
 

@@ -136,7 +136,8 @@ def vsfl_weight(success_rate: jnp.ndarray, alpha: float) -> jnp.ndarray:
     return jnp.power(p, alpha) * jnp.power(1.0 - p, 1.0 - alpha)
 
 
-def sfl_top_k(success_rate: jnp.ndarray, episodes_finished: jnp.ndarray, k: int) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
+def sfl_top_k(success_rate: jnp.ndarray, episodes_finished: jnp.ndarray,
+              k: int) -> tuple[jnp.ndarray, jnp.ndarray, jnp.ndarray]:
     """The K levels of highest learnability p(1-p) among N candidates.
 
     A level with no finished episode has no success estimate: it is excluded (ranked below

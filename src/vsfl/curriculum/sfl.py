@@ -44,7 +44,8 @@ def make_sfl(config: SFLConfig, level_source: LevelSource, name: str = "sfl") ->
 
     def step(state: SFLState, runner, key, callbacks: Callbacks, iteration=None):
         if config.num_buffer_envs > callbacks.num_envs:
-            raise UserError(f"sfl num_buffer_envs={config.num_buffer_envs} exceeds the {callbacks.num_envs} training envs")
+            raise UserError(f"sfl num_buffer_envs={config.num_buffer_envs} exceeds the "
+                            f"{callbacks.num_envs} training envs")
         refresh_key, pick_key, fresh_key, rollout_key = jax.random.split(key, 4)
 
         def refresh(state, runner):
@@ -52,16 +53,17 @@ def make_sfl(config: SFLConfig, level_source: LevelSource, name: str = "sfl") ->
             candidates = sample_levels(level_source, candidate_key, config.num_candidates)
             runner, success_rate, finished = callbacks.estimate_success(runner, estimate_key, candidates)
             indices, top_learnability, valid = sfl_top_k(success_rate, finished, config.buffer_size)
-            finished_any = finished > 0
             state = state.replace(levels=take_levels(candidates, indices), learnability=top_learnability,
                                   valid=valid, refreshes=state.refreshes + 1)
-            candidate_learnability = jnp.where(finished_any, learnability(jnp.where(finished_any, success_rate, 0.0)), 0.0)
+            counted = finished > 0
+            success = jnp.where(counted, success_rate, 0.0)
+            num_counted = jnp.maximum(counted.sum(), 1)
             return state, runner, {
                 "curriculum/sfl_refreshed": jnp.asarray(1.0, jnp.float32),
-                "curriculum/sfl_candidates_mean_learnability": candidate_learnability.sum() / jnp.maximum(finished_any.sum(), 1),
-                "curriculum/sfl_candidates_finished_fraction": finished_any.mean(),
-                "curriculum/sfl_candidates_mean_success": jnp.where(finished_any, success_rate, 0.0).sum()
-                / jnp.maximum(finished_any.sum(), 1),
+                "curriculum/sfl_candidates_mean_learnability": jnp.where(counted, learnability(success), 0.0).sum()
+                / num_counted,
+                "curriculum/sfl_candidates_finished_fraction": counted.mean(),
+                "curriculum/sfl_candidates_mean_success": success.sum() / num_counted,
             }
 
         def keep(state, runner):
@@ -81,7 +83,8 @@ def make_sfl(config: SFLConfig, level_source: LevelSource, name: str = "sfl") ->
 
         valid_count = jnp.maximum(state.valid.sum(), 1)
         metrics = {**rollout_metrics, **metrics, **training_metrics(scores),
-                   "curriculum/sfl_top_k_mean_learnability": jnp.where(state.valid, state.learnability, 0.0).sum() / valid_count,
+                   "curriculum/sfl_top_k_mean_learnability": jnp.where(state.valid, state.learnability, 0.0).sum()
+                   / valid_count,
                    "curriculum/sfl_top_k_valid_fraction": state.valid.mean(),
                    "curriculum/sfl_buffer_env_fraction": from_buffer.mean(),
                    "curriculum/sfl_refreshes": state.refreshes}

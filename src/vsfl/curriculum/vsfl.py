@@ -63,7 +63,8 @@ def make_vsfl(config: VSFLConfig, pool: LevelArrays, name: str = "v-sfl") -> Cur
         def refresh(state, runner):
             subsample_key, estimate_key = jax.random.split(refresh_key)
             indices = jax.random.choice(subsample_key, size, (subsample,), replace=False).astype(jnp.int32)
-            runner, success_rate, finished = callbacks.estimate_success(runner, estimate_key, take_levels(pool, indices))
+            candidates = take_levels(pool, indices)
+            runner, success_rate, finished = callbacks.estimate_success(runner, estimate_key, candidates)
             weights = jnp.where(finished > 0, vsfl_weight(success_rate, config.alpha), 0.0)
             state = state.replace(buffer_indices=indices, weights=weights.astype(jnp.float32),
                                   success_rate=jnp.where(finished > 0, success_rate, 0.0).astype(jnp.float32),
@@ -79,7 +80,8 @@ def make_vsfl(config: VSFLConfig, pool: LevelArrays, name: str = "v-sfl") -> Cur
 
         indices, uniform = sample_pool_indices(pick_key, state.weights, state.buffer_indices, size,
                                                config.uniform_prob, callbacks.num_envs)
-        runner, scores, rollout_metrics = callbacks.rollout_and_score(runner, rollout_key, take_levels(pool, indices), True)
+        levels = take_levels(pool, indices)
+        runner, scores, rollout_metrics = callbacks.rollout_and_score(runner, rollout_key, levels, True)
 
         total = jnp.maximum(state.weights.sum(), jnp.finfo(jnp.float32).tiny)
         metrics = {**rollout_metrics, **metrics, **training_metrics(scores),
