@@ -64,7 +64,7 @@ def make_update(config: PPOConfig, networks: Networks):
             updates, opt_state = optimizer.update(grads, opt_state, params)
             learning_rate = learning_rate_at(config, slot)
             params = jax.tree.map(lambda p, u: p - learning_rate * u, params, updates)
-            return (params, opt_state), (terms, optax.global_norm(grads))
+            return (params, opt_state), (terms, optax.tree.norm(grads))
 
         def run_epoch(params, opt_state, epoch_key, epoch):
             order = jax.random.permutation(epoch_key, batch.actions.shape[0])
