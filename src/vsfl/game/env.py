@@ -47,7 +47,7 @@ class EnvParams:
     reward_scale: float = C.REWARD_SCALE
     solver_iterations: int = struct.field(pytree_node=False, default=C.SOLVER_ITERATIONS)
     substeps: int = struct.field(pytree_node=False, default=1)
-    contact_slots: int = struct.field(pytree_node=False, default=3)
+    contact_slots: int = struct.field(pytree_node=False, default=2)
 
     @property
     def frames_per_decision(self) -> int:

@@ -149,7 +149,7 @@ def simulate_plans_jax(
     plans: Sequence[Plan],
     fps: int = C.PHYSICS_FPS,
     solver_iterations: int = C.SOLVER_ITERATIONS,
-    contact_slots: int = 3,
+    contact_slots: int = 2,
 ) -> list[PlanResult]:
     """Simulate many plans as one batch on the JAX backend. `level` is one level for all
     plans or one level per plan. Raises `UserError` when the backend cannot run a level."""

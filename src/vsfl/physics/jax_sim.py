@@ -65,8 +65,9 @@ class PhysicsParams:
     solver_iterations: int = struct.field(pytree_node=False, default=C.SOLVER_ITERATIONS)
     substeps: int = struct.field(pytree_node=False, default=1)
     """Chipmunk steps per frame, each of dt / substeps (1 reproduces pymunk at 1/dt fps)."""
-    contact_slots: int = struct.field(pytree_node=False, default=3)
-    """Most contacts solved in one step (the ball rarely touches more than two blocks)."""
+    contact_slots: int = struct.field(pytree_node=False, default=2)
+    """Most contacts solved in one step: the touching blocks of lowest index. The ball rarely
+    touches three blocks at once; 2 agreed with pymunk on every case of `vsfl bench parity`."""
     persistence: int = struct.field(pytree_node=False, default=C.COLLISION_PERSISTENCE)
 
 
