@@ -37,6 +37,7 @@ GENERATOR_FACTORIES: dict[str, Callable[..., Generator]] = {
 
 SAMPLE_CHUNK = 4096
 """`sample_levels` draws at most this many levels per jitted call (bounded memory and shapes)."""
+MIN_BUCKET = 64
 
 
 def generator_names() -> list[str]:
@@ -81,11 +82,13 @@ def sample_arrays(name: str, seed: int, n: int, start: int = 0) -> LevelArrays:
         raise UserError(f"seed must be in [0, 2**32), got {seed}")
     generate = _batched(name) if name in GENERATOR_FACTORIES else make_generator(name)
     chunks = []
-    for offset in range(start, start + n, SAMPLE_CHUNK):
+    for offset in range(start, max(start + n, start + 1), SAMPLE_CHUNK):
         size = min(SAMPLE_CHUNK, start + n - offset)
-        chunks.append(jax.tree.map(np.asarray, generate(level_keys(seed, offset, size))))
-    if not chunks:
-        chunks.append(jax.tree.map(lambda x: np.asarray(x)[:0], generate(level_keys(seed, 0, 1))))
+        # Draw a power-of-two batch (>= MIN_BUCKET) and keep the first `size`: one compile per
+        # bucket instead of one per n; level i only depends on its own key, so this is exact.
+        bucket = min(SAMPLE_CHUNK, max(MIN_BUCKET, 1 << max(size - 1, 0).bit_length()))
+        batch = generate(level_keys(seed, offset, bucket))
+        chunks.append(jax.tree.map(lambda x, size=size: np.asarray(x)[:size], batch))
     return jax.tree.map(lambda *xs: np.concatenate(xs), *chunks)
 
 

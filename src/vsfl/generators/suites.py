@@ -179,6 +179,7 @@ def write_suite(
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{name}.", suffix=".tmp")
     with os.fdopen(fd, "w") as handle:
         handle.write(_dump(data))
+    os.chmod(tmp, 0o644)  # mkstemp makes it private; package data is world-readable
     os.replace(tmp, path)
     return path
 
@@ -189,6 +190,18 @@ def _dump(data: Mapping[str, Any]) -> str:
     lines = json.dumps(head, indent=2)[:-2] + ',\n  "levels": [\n'
     body = ",\n".join("    " + json.dumps(entry, separators=(", ", ": ")) for entry in data["levels"])
     return lines + body + "\n  ]\n}\n"
+
+
+# --------------------------------------------------------------------------- pictures
+def write_contact_sheet(name: str, path: Path, columns: int = 10, tile_size: int = 150) -> Path:
+    """Draw every level of suite `name` (titled with its level name) into one PNG at `path`,
+    with `vsfl.game.render.contact_sheet`. Returns the path."""
+    from vsfl.game.render import contact_sheet, save_png
+
+    pairs = load_suite(name)
+    image = contact_sheet([level for _, level in pairs], columns=columns, titles=[n for n, _ in pairs],
+                          tile_size=tile_size)
+    return save_png(image, path)
 
 
 # --------------------------------------------------------------------------- procedural suites

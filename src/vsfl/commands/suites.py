@@ -1,0 +1,55 @@
+"""`vsfl suites`: list the frozen test suites with their level counts; draw contact sheets.
+
+    vsfl suites                         a table: suite, present, levels, how it is made
+    vsfl suites --sheet DIR             also DIR/<suite>.png, one contact sheet per present suite
+    vsfl suites --suite handmade --sheet DIR   only the named suite(s)
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def suites(
+    sheet: Path = typer.Option(None, "--sheet", help="Write one contact sheet PNG per present suite into this folder."),
+    suite: list[str] = typer.Option(None, "--suite", help="Only this suite (repeatable)."),
+    columns: int = typer.Option(10, min=1, help="Contact sheet columns."),
+    tile: int = typer.Option(150, min=32, help="Contact sheet tile size in pixels."),
+) -> None:
+    """List the test suites (procedural-shift, procedural-rotate, handmade, vlm-shift, vlm-rotate)
+    with their level counts, and optionally draw them."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from vsfl.errors import UserError
+    from vsfl.generators.suites import list_suites, write_contact_sheet
+
+    infos = list_suites()
+    if suite:
+        known = {info.name for info in infos}
+        unknown = [name for name in suite if name not in known]
+        if unknown:
+            raise UserError(f"unknown suite {unknown[0]!r}; known: {', '.join(sorted(known))}")
+        infos = [info for info in infos if info.name in suite]
+    console = Console()
+    table = Table(title="vsfl test suites")
+    for column in ("suite", "present", "levels", "made by"):
+        table.add_column(column, justify="right" if column == "levels" else "left")
+    for info in infos:
+        table.add_row(info.name, "yes" if info.present else "no", str(info.count) if info.present else "-",
+                      info.made_by)
+    console.print(table)
+    if sheet is not None:
+        sheet.mkdir(parents=True, exist_ok=True)
+        for info in infos:
+            if not info.present:
+                console.print(f"{info.name}: not present, no sheet")
+                continue
+            path = write_contact_sheet(info.name, sheet / f"{info.name}.png", columns=columns, tile_size=tile)
+            console.print(f"wrote {path}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("suites")(suites)
