@@ -29,6 +29,7 @@ from vsfl.game import rules
 from vsfl.game.level import Level
 from vsfl.game.level_arrays import LevelArrays, UnsupportedLevel, from_level
 from vsfl.physics import jax_sim
+from vsfl.physics.parallel import device_parallel
 from vsfl.physics.pymunk_backend import PymunkGame
 
 REPORT_TIMES_S = (1, 2, 3, 5)
@@ -112,33 +113,52 @@ def simulate_plan_pymunk(level: Level, plan: Plan, fps: int = C.PHYSICS_FPS) -> 
 
 
 # ------------------------------------------------------------------------------------- jax
-@functools.partial(jax.jit, static_argnames=("max_frames", "fps", "solver_iterations", "contact_slots"))
+STEP_FRAMES = 24
+"""Frames the JAX plan simulator runs per step; a scene stops early at its next event."""
+
+
+@functools.lru_cache(maxsize=None)
+def _batch_runner(max_frames: int, fps: int, solver_iterations: int, contact_slots: int):
+    """`_simulate_batch` for these settings, jitted and split over all local devices."""
+    return device_parallel(functools.partial(
+        _simulate_batch, max_frames=max_frames, fps=fps, solver_iterations=solver_iterations,
+        contact_slots=contact_slots))
+
+
 def _simulate_batch(levels: LevelArrays, click_frames, click_blocks, max_frames, fps, solver_iterations, contact_slots):
     """levels: batched LevelArrays (P); click_frames/click_blocks: (P, M) int32, -1 = none.
-    Returns solve frame (P,) (-1 if unsolved) and ball positions (P, len(REPORT_TIMES_S), 2)."""
+    Returns solve frame (P,) (-1 if unsolved) and ball positions (P, len(REPORT_TIMES_S), 2).
+
+    Each scene advances from event to event (a click frame, a report frame, the time limit) in
+    runs of up to `STEP_FRAMES` frames, so the physics runs many frames per call."""
     params = jax_sim.PhysicsParams(dt=1.0 / fps, solver_iterations=solver_iterations, contact_slots=contact_slots)
     report = jnp.array([t * fps for t in REPORT_TIMES_S], jnp.int32)
+    n_clicks = click_frames.shape[1]
+    n_steps = -(-max_frames // STEP_FRAMES) + n_clicks + len(REPORT_TIMES_S) + 1
 
     def one(level, frames, blocks):
         scene = jax_sim.Scene(level.block_a, level.block_b, level.ball[2])
         centres = rules.block_centres(level)
         state = jax_sim.initial_state(level.ball[:2], level.block_exists)
+        events = jnp.concatenate([jnp.where(blocks >= 0, frames, max_frames), report, jnp.array([max_frames])])
 
-        def frame_step(carry, f):
-            state, solve_frame, reported = carry
-            for m in range(frames.shape[0]):
-                click = (frames[m] == f) & (blocks[m] >= 0)
+        def step(carry, _):
+            state, frame, solve_frame, reported = carry
+            running = solve_frame < 0
+            for m in range(n_clicks):
+                click = running & (frames[m] == frame) & (blocks[m] >= 0)
                 point = jnp.where(click, centres[jnp.maximum(blocks[m], 0)], 0.0)
-                removed = rules.clicked_block(level, state.block_active, point)
-                state = jax_sim.eliminate(state, removed)
-            state, _ = jax_sim.run_frames(state, scene, params, 1, floor_y=C.WORLD_SIZE)
-            now_solved = rules.solved(state.position) & (solve_frame < 0)
-            solve_frame = jnp.where(now_solved, f + 1, solve_frame)
-            reported = jnp.where((report == f + 1)[:, None], state.position[None, :], reported)
-            return (state, solve_frame, reported), None
+                state = jax_sim.eliminate(state, rules.clicked_block(level, state.block_active, point))
+            next_event = jnp.min(jnp.where(events > frame, events, max_frames))
+            budget = jnp.where(running, next_event - frame, 0)
+            state, ran = jax_sim.run_frames(state, scene, params, STEP_FRAMES, budget, floor_y=C.WORLD_SIZE)
+            frame = frame + ran
+            solve_frame = jnp.where(running & rules.solved(state.position), frame, solve_frame)
+            reported = jnp.where((report == frame)[:, None] & running, state.position[None, :], reported)
+            return (state, frame, solve_frame, reported), None
 
-        init = (state, jnp.int32(-1), jnp.zeros((len(REPORT_TIMES_S), 2), jnp.float32))
-        (state, solve_frame, reported), _ = jax.lax.scan(frame_step, init, jnp.arange(max_frames, dtype=jnp.int32))
+        init = (state, jnp.int32(0), jnp.int32(-1), jnp.zeros((len(REPORT_TIMES_S), 2), jnp.float32))
+        (_, _, solve_frame, reported), _ = jax.lax.scan(step, init, None, length=n_steps)
         return solve_frame, reported
 
     return jax.vmap(one)(levels, click_frames, click_blocks)
@@ -150,9 +170,11 @@ def simulate_plans_jax(
     fps: int = C.PHYSICS_FPS,
     solver_iterations: int = C.SOLVER_ITERATIONS,
     contact_slots: int = 2,
+    pad_to: int | None = None,
 ) -> list[PlanResult]:
     """Simulate many plans as one batch on the JAX backend. `level` is one level for all
-    plans or one level per plan. Raises `UserError` when the backend cannot run a level."""
+    plans or one level per plan. `pad_to` fixes the compiled batch size (callers that make
+    many calls pass their batch size). Raises `UserError` when the backend cannot run a level."""
     levels = [level] * len(plans) if isinstance(level, Level) else list(level)
     if len(levels) != len(plans):
         raise ValueError(f"{len(levels)} levels for {len(plans)} plans")
@@ -163,17 +185,22 @@ def simulate_plans_jax(
         arrays = [from_level(lv) for lv in levels]
     except UnsupportedLevel as exc:
         raise UserError(str(exc)) from None
-    width = max(1, max(len(p) for p in parsed))
-    frames = np.full((len(plans), width), -1, np.int32)
-    blocks = np.full((len(plans), width), -1, np.int32)
+    # Pad the batch (to a power of two up to 1024, then to a multiple of 1024) and the clicks
+    # (to at least two), so that repeated calls reuse a few compiled shapes.
+    width = max(2, max(len(p) for p in parsed))
+    padded = max(8, 1 << (len(plans) - 1).bit_length()) if len(plans) <= 1024 else -(-len(plans) // 1024) * 1024
+    if pad_to is not None:
+        padded = max(pad_to, len(plans))
+    frames = np.full((padded, width), -1, np.int32)
+    blocks = np.full((padded, width), -1, np.int32)
     for i, clicks in enumerate(parsed):
         for m, (f, b) in enumerate(clicks):
             frames[i, m], blocks[i, m] = f, b
+    arrays += [arrays[0]] * (padded - len(arrays))
     batch = jax.tree.map(lambda *xs: jnp.stack(xs), *arrays)
     max_frames = int(round(C.TIME_LIMIT_S * fps))
-    solve, reported = _simulate_batch(
-        batch, jnp.asarray(frames), jnp.asarray(blocks), max_frames, fps, solver_iterations, contact_slots
-    )
+    runner = _batch_runner(max_frames, fps, solver_iterations, contact_slots)
+    solve, reported = runner(batch, jnp.asarray(frames), jnp.asarray(blocks))
     solve, reported = np.asarray(solve), np.asarray(reported)
     results = []
     for i in range(len(plans)):

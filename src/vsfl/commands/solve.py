@@ -1,0 +1,79 @@
+"""`vsfl solve LEVEL.json` and `vsfl demo`: find a solving click plan by batched search."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+
+def _solve_and_report(level, name: str, out_dir: Path, max_clicks: int) -> dict:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from vsfl.experiments.solve import count_candidates, rollout_gif, search_solution
+    from vsfl.game.render import render_level, save_png
+
+    console = Console(stderr=True)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    picture = save_png(render_level(level), out_dir / f"{name}.png")
+    console.print(f"rendered {picture}")
+    total = count_candidates(level, max_clicks)
+    with Progress(TextColumn("searching plans"), BarColumn(), MofNCompleteColumn(),
+                  TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), console=console) as progress:
+        task = progress.add_task("search", total=total, rate="")
+
+        def advance(n):
+            progress.advance(task, n)
+            t = progress.tasks[task]
+            if t.elapsed:
+                progress.update(task, rate=f"{t.completed / t.elapsed:,.0f} plans/s")
+
+        solution = search_solution(level, max_clicks, progress=advance)
+    report = solution.to_json()
+    if solution.plan is not None:
+        gif = rollout_gif(level, solution.plan, out_dir / f"{name}_solution.gif")
+        report["gif"] = str(gif)
+        console.print(f"wrote {gif}")
+    report["png"] = str(picture)
+    (out_dir / f"{name}_solution.json").write_text(json.dumps(report, indent=2) + "\n")
+    return report
+
+
+def solve(
+    level_path: Path = typer.Argument(..., metavar="LEVEL.json"),
+    out: Path = typer.Option(Path("out"), "-o", "--out", help="Folder for the picture, the GIF and the JSON report."),
+    max_clicks: int = typer.Option(2, min=0, max=6, help="Most clicks in a plan."),
+) -> None:
+    """Search click plans on the 0.4 s decision grid with the batched simulator; print the best
+    solving plan (fewest clicks, then earliest solve) as JSON and write a GIF of it."""
+    from vsfl.errors import UserError
+    from vsfl.game.level import Level
+    from vsfl.game.level_arrays import UnsupportedLevel, from_level
+
+    level = Level.load(level_path).check(str(level_path))
+    try:
+        from_level(level)
+    except UnsupportedLevel as exc:
+        raise UserError(f"{level_path}: {exc}") from None
+    report = _solve_and_report(level, level_path.stem, out, max_clicks)
+    print(json.dumps(report))
+    if report["plan"] is None:
+        raise typer.Exit(1)
+
+
+def demo(
+    out: Path = typer.Option(Path("out"), "-o", "--out", help="Folder for the outputs."),
+) -> None:
+    """Offline demo: render the thesis template, find a plan that solves it with the batched
+    simulator, print it and write a GIF of the solved rollout."""
+    from vsfl.game.builtin import TEMPLATE_NAME, template
+
+    report = _solve_and_report(template(), TEMPLATE_NAME, out, 2)
+    print(json.dumps(report))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("solve")(solve)
+    app.command("demo")(demo)
