@@ -8,15 +8,17 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Annotated
 
 import typer
 
 
 def suites(
-    sheet: Path = typer.Option(None, "--sheet", help="Write one contact sheet PNG per present suite into this folder."),
-    suite: list[str] = typer.Option(None, "--suite", help="Only this suite (repeatable)."),
-    columns: int = typer.Option(10, min=1, help="Contact sheet columns."),
-    tile: int = typer.Option(150, min=32, help="Contact sheet tile size in pixels."),
+    sheet: Annotated[Path | None, typer.Option("--sheet", metavar="DIR", help="Write one contact sheet PNG per present suite into "
+                                                              "this folder.")] = None,
+    suite: Annotated[list[str] | None, typer.Option("--suite", metavar="NAME", help="Only this suite (repeatable).")] = None,
+    columns: Annotated[int, typer.Option(min=1, help="Contact sheet columns.")] = 10,
+    tile: Annotated[int, typer.Option(min=32, help="Contact sheet tile size in pixels.")] = 150,
 ) -> None:
     """List the test suites (procedural-shift, procedural-rotate, handmade, vlm-shift, vlm-rotate)
     with their level counts, and optionally draw them."""

@@ -61,14 +61,14 @@ def play_plan(level: Level, plan: Sequence[Sequence[float]], fps: int = C.PHYSIC
         block = int(block)
         if not 0 <= block < level.num_blocks:
             raise ValueError(f"plan clicks block {block}; the level has {level.num_blocks} blocks")
-        clicks.setdefault(int(round(float(time_s) * fps)), []).append(block)
+        clicks.setdefault(round(float(time_s) * fps), []).append(block)
     last_click = max(clicks, default=-1)
     game = PymunkGame(level.blocks, level.balls, level.eli, level.dynamic, level.joints, level.springs, fps=fps)
     bodies0 = list(game.space.bodies)
     removed: list[int] = []
     missed = 0
     rest_frames = 0
-    max_frames = int(round(time_limit_s * fps))
+    max_frames = round(time_limit_s * fps)
     for frame in range(max_frames):
         pending = clicks.get(frame, [])
         for block in pending[:-1]:  # more than one click on a frame: all but the last alone
@@ -83,7 +83,7 @@ def play_plan(level: Level, plan: Sequence[Sequence[float]], fps: int = C.PHYSIC
         if game.solved():
             return Outcome(True, game.time_s, tuple(removed), missed)
         if stop_at_rest and frame > last_click:
-            x, y, vx, vy, _, w = game.ball_state()[0]
+            _, _, vx, vy, _, w = game.ball_state()[0]
             radius = level.balls[0][2]
             rest_frames = rest_frames + 1 if max(abs(vx), abs(vy), abs(w) * radius) < REST_SPEED else 0
             if rest_frames >= REST_SECONDS * fps:
@@ -168,7 +168,7 @@ def plan_actions(level: Level, plan: Sequence[Sequence[float]], num_decisions: i
     actions = [0] * num_decisions
     eliminable = level.eliminable_blocks
     for time_s, block in plan:
-        decision = int(round(float(time_s) / DECISION_S))
+        decision = round(float(time_s) / DECISION_S)
         if abs(decision * DECISION_S - float(time_s)) > 1e-6:
             raise ValueError(f"click at {time_s} s is not a decision time (a multiple of {DECISION_S:g} s)")
         if int(block) not in eliminable:
@@ -186,7 +186,6 @@ def play_plans_jax(levels: Sequence[Level], plans: Sequence[Sequence[Sequence[fl
 
     Plans must click at decision times (`plan_actions`). `removed` in the outcomes lists the
     blocks gone at the end, in index order; `clicks_missed` is not tracked there (always 0)."""
-    import jax
     import jax.numpy as jnp
     import numpy as np
 
