@@ -1,0 +1,269 @@
+"""The pool store: append-only JSONL files of generation records.
+
+A pool is two files:
+
+- the **log** (``NAME.log.jsonl``): one record per generation attempt, accepted or rejected,
+  in the order attempts finished;
+- the **pool** (``NAME.jsonl``): the accepted records only, one per distinct scene
+  (`Level.stable_hash`), in the order they were accepted.
+
+A record is one JSON object per line (see `RECORD_FIELDS`). Each is written with a single
+``write`` then flushed (and fsync'ed when ``durable``), log first, then pool. So a run killed at
+any moment leaves at most one torn last line, which the next `PoolWriter` cuts off (that attempt
+is simply made again), and an accepted record that reached the log but not the pool is copied
+over on reopening: nothing is lost and nothing is duplicated.
+
+Every generator (VLM or not) writes this format; training code reads it with `load_pool`.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import json
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from vsfl.errors import UserError
+from vsfl.game.level import Level, LevelFormatError
+
+RECORD_VERSION = 1
+
+RECORD_FIELDS = {
+    "version": "record format version (1)",
+    "attempt": "0-based attempt index within the run; the attempt's seed derives from it",
+    "generator": "vlm, random, procedural-shift, procedural-rotate, ...",
+    "variant": "prompt variant (VLM only), e.g. variation-think",
+    "model": "model name as sent to the server (VLM only)",
+    "base_url": "the server's base URL (VLM only; 'embedded' for vsfl's own llama server)",
+    "structured": "structured-output dialect: openai, llama-cpp or none (VLM only)",
+    "temperature": "sampling temperature (VLM only)",
+    "max_tokens": "completion token limit (VLM only)",
+    "seed": "the attempt's seed (sent to the server for VLMs; the generator's seed otherwise)",
+    "example_name": "name of the in-context example (VLM only)",
+    "example_hash": "stable hash of the in-context example (VLM only)",
+    "sampling": "extra sampling fields sent with the request, e.g. top_k, min_p (VLM only)",
+    "constraints": "schema bounds of a structured request: max_text_chars, radius_range (VLM only)",
+    "images_sent": "images attached to the request (VLM only)",
+    "notes": "facts about the request, e.g. a visual variant sent without its picture",
+    "raw_reply": "the model's reply text, unchanged (VLM only)",
+    "finish_reason": "the server's finish reason, e.g. stop or length (VLM only)",
+    "think": "the reply's think part, if any",
+    "description": "the reply's description part, if any",
+    "status": "accepted or rejected",
+    "reason": "why it was rejected (see vsfl.generators.vlm.parse.REJECTION_REASONS), else null",
+    "detail": "one line on the rejection, else null",
+    "level": "the level in I-PHYRE's dict form (accepted records), else null",
+    "level_hash": "Level.stable_hash() of the parsed level, when one parsed",
+    "prompt_tokens": "input tokens reported by the server",
+    "completion_tokens": "output tokens reported by the server",
+    "cost_usd": "cost in US dollars (null when the model's price is unknown)",
+    "latency_s": "wall time of the request including retries, seconds",
+    "request_attempts": "HTTP tries made for this attempt (1 = no retry)",
+    "created_at": "UTC time the record was written (ISO 8601)",
+}
+"""Every field of a record and what it holds (absent fields read as null)."""
+
+
+def default_log_path(pool_path: str | Path) -> Path:
+    """``x/NAME.jsonl`` -> ``x/NAME.log.jsonl`` (any other name gets ``.log.jsonl`` appended)."""
+    pool_path = Path(pool_path)
+    stem = pool_path.name[: -len(".jsonl")] if pool_path.name.endswith(".jsonl") else pool_path.name
+    return pool_path.with_name(stem + ".log.jsonl")
+
+
+def _repair_torn_tail(path: Path) -> bool:
+    """Cut a last line that has no newline (a write interrupted by a kill). True if cut."""
+    if not path.exists() or path.stat().st_size == 0:
+        return False
+    with path.open("rb+") as handle:
+        handle.seek(-1, os.SEEK_END)
+        if handle.read(1) == b"\n":
+            return False
+        handle.seek(0)
+        keep = handle.read().rfind(b"\n") + 1
+        handle.truncate(keep)
+    return True
+
+
+def iter_records(path: str | Path) -> Iterator[dict[str, Any]]:
+    """The records of a pool or log file, in order.
+
+    A torn last line (no newline: the writer was killed) is skipped; any other line that is not
+    a JSON object raises a one-line `UserError` naming the file and line.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{path}: no such pool file")
+    with path.open("r", encoding="utf-8") as handle:
+        for number, line in enumerate(handle, start=1):
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError:
+                if not line.endswith("\n"):
+                    return  # torn tail
+                raise UserError(f"{path}:{number}: not a JSON record") from None
+            if not isinstance(record, dict):
+                raise UserError(f"{path}:{number}: not a JSON object")
+            yield record
+
+
+def read_records(path: str | Path) -> list[dict[str, Any]]:
+    """`iter_records` as a list."""
+    return list(iter_records(path))
+
+
+def load_pool(path: str | Path) -> list[Level]:
+    """The accepted, distinct levels of a pool (or log) file, in the order they were accepted.
+
+    Raises `UserError` for a missing file, a malformed line or an accepted record whose level
+    does not read or validate.
+    """
+    levels: list[Level] = []
+    seen: set[str] = set()
+    for number, record in enumerate(iter_records(path), start=1):
+        if record.get("status") != "accepted":
+            continue
+        try:
+            level = Level.from_dict(record["level"]).check()
+        except (KeyError, TypeError, LevelFormatError, ValueError) as exc:
+            raise UserError(f"{path}: record {number} (accepted) has no valid level: {exc}") from None
+        digest = level.stable_hash()
+        if digest in seen:
+            continue
+        seen.add(digest)
+        levels.append(level)
+    return levels
+
+
+@dataclasses.dataclass
+class PoolStats:
+    """Counts over a log: attempts, accepted, rejections by reason, tokens and cost."""
+
+    attempts: int = 0
+    accepted: int = 0
+    rejected: collections.Counter = dataclasses.field(default_factory=collections.Counter)
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    cost_usd: float = 0.0
+    cost_unknown: int = 0
+    latency_s: float = 0.0
+
+    def add(self, record: dict[str, Any]) -> None:
+        self.attempts += 1
+        if record.get("status") == "accepted":
+            self.accepted += 1
+        else:
+            self.rejected[record.get("reason") or "unknown"] += 1
+        self.prompt_tokens += int(record.get("prompt_tokens") or 0)
+        self.completion_tokens += int(record.get("completion_tokens") or 0)
+        cost = record.get("cost_usd")
+        if cost is None and record.get("generator") == "vlm":
+            self.cost_unknown += 1
+        else:
+            self.cost_usd += float(cost or 0.0)
+        self.latency_s += float(record.get("latency_s") or 0.0)
+
+
+class PoolWriter:
+    """Appends records to a pool and its log (see the module docstring).
+
+    On opening it repairs torn tails, reads what is there (attempt indices done, accepted
+    hashes, stats) and copies to the pool any accepted log record missing from it.
+    durable: fsync after every record (crash-safe against power loss, not only kills).
+    Not thread-safe: call `add` from one thread.
+    """
+
+    def __init__(self, pool_path: str | Path, log_path: str | Path | None = None, *, durable: bool = True):
+        self.pool_path = Path(pool_path)
+        self.log_path = Path(log_path) if log_path is not None else default_log_path(self.pool_path)
+        if self.pool_path.resolve() == self.log_path.resolve():
+            raise UserError(f"{self.pool_path}: the pool and its log must be different files")
+        self.durable = durable
+        for path in (self.pool_path, self.log_path):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            _repair_torn_tail(path)
+        self.stats = PoolStats()
+        self.done_attempts: set[int] = set()
+        self.first_record: dict[str, Any] | None = None
+        accepted_in_log: dict[str, dict[str, Any]] = {}
+        if self.log_path.exists():
+            for record in iter_records(self.log_path):
+                if self.first_record is None:
+                    self.first_record = record
+                self.stats.add(record)
+                if isinstance(record.get("attempt"), int):
+                    self.done_attempts.add(record["attempt"])
+                if record.get("status") == "accepted" and record.get("level_hash"):
+                    accepted_in_log.setdefault(record["level_hash"], record)
+        self.accepted_hashes: dict[str, int | None] = {}
+        if self.pool_path.exists():
+            for record in iter_records(self.pool_path):
+                if record.get("status") == "accepted" and record.get("level_hash"):
+                    self.accepted_hashes.setdefault(record["level_hash"], record.get("attempt"))
+                    if self.first_record is None:
+                        self.first_record = record
+        self._log = self.log_path.open("a", encoding="utf-8")
+        self._pool = self.pool_path.open("a", encoding="utf-8")
+        self.recovered = 0
+        for digest, record in accepted_in_log.items():
+            if digest not in self.accepted_hashes:
+                self._append(self._pool, record)
+                self.accepted_hashes[digest] = record.get("attempt")
+                self.recovered += 1
+
+    @property
+    def accepted(self) -> int:
+        """Distinct accepted levels in the pool."""
+        return len(self.accepted_hashes)
+
+    @property
+    def next_attempt(self) -> int:
+        """One past the highest attempt index in the log (0 for a new pool)."""
+        return max(self.done_attempts) + 1 if self.done_attempts else 0
+
+    def _append(self, handle: Any, record: dict[str, Any]) -> None:
+        handle.write(json.dumps(record, ensure_ascii=False, separators=(",", ":")) + "\n")
+        handle.flush()
+        if self.durable:
+            os.fsync(handle.fileno())
+
+    def add(self, record: dict[str, Any]) -> dict[str, Any]:
+        """Write one attempt's record; return it as written.
+
+        An accepted record whose ``level_hash`` is already in the pool is turned into a
+        rejection with reason ``duplicate`` before it is written.
+        """
+        record = dict(record)
+        record.setdefault("version", RECORD_VERSION)
+        digest = record.get("level_hash")
+        if record.get("status") == "accepted":
+            if not digest:
+                raise ValueError("an accepted record needs its level_hash")
+            if digest in self.accepted_hashes:
+                first = self.accepted_hashes[digest]
+                record.update(status="rejected", reason="duplicate",
+                              detail=f"same scene as attempt {first}" if first is not None else "same scene as an earlier level")
+        self._append(self._log, record)
+        if record.get("status") == "accepted":
+            self._append(self._pool, record)
+            self.accepted_hashes[digest] = record.get("attempt")
+        if isinstance(record.get("attempt"), int):
+            self.done_attempts.add(record["attempt"])
+        self.stats.add(record)
+        return record
+
+    def close(self) -> None:
+        for handle in (self._log, self._pool):
+            if not handle.closed:
+                handle.close()
+
+    def __enter__(self) -> PoolWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
