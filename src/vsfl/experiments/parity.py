@@ -80,16 +80,22 @@ def _deviation(reference: PlanResult, candidate: PlanResult) -> list[float]:
 
 def compare(family: str, levels: Sequence[Level], plans_per_level: int, seed: int,
             progress: Callable[[int], None] | None = None, contact_slots: int = 2) -> ParityRow:
-    """Simulate every (level, plan) case on both backends and tally agreement."""
+    """Every level with the no-op plan and `plans_per_level - 1` random plans."""
     rng = np.random.default_rng(seed)
-    case_levels: list[Level] = []
-    case_plans: list[list] = []
+    cases = []
     for level in levels:
-        plans = [[]] + random_plans(level, plans_per_level - 1, rng)
-        case_levels += [level] * len(plans)
-        case_plans += plans
+        cases += [(level, plan) for plan in [[]] + random_plans(level, plans_per_level - 1, rng)]
+    return compare_cases(family, cases, progress, contact_slots, num_levels=len(levels))
+
+
+def compare_cases(family: str, cases: Sequence[tuple[Level, list]], progress: Callable[[int], None] | None = None,
+                  contact_slots: int = 2, num_levels: int | None = None) -> ParityRow:
+    """Simulate every (level, plan) case on both backends and tally agreement."""
+    case_levels = [lv for lv, _ in cases]
+    case_plans = [plan for _, plan in cases]
     fast = simulate_plans_jax(case_levels, case_plans, contact_slots=contact_slots)
-    row = ParityRow(family, len(levels), len(case_plans), 0, 0, 0, [])
+    levels = num_levels if num_levels is not None else len({lv.stable_hash() for lv in case_levels})
+    row = ParityRow(family, levels, len(case_plans), 0, 0, 0, [])
     for level, plan, got in zip(case_levels, case_plans, fast):
         ref = simulate_plan_pymunk(level, plan)
         row.solved_reference += ref.solved

@@ -7,6 +7,7 @@ They mirror I-PHYRE 0.2.3 (`iphyre.simulator.IPHYRE`) and its on-the-fly RL wrap
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 
 from vsfl import constants as C
@@ -69,13 +70,21 @@ def object_rows(level: LevelArrays, block_active: jnp.ndarray, ball_xy: jnp.ndar
     return jnp.where(is_ball_slot[:, None], ball_row[None, :], block_rows)
 
 
+def _divide_exactly(x: jnp.ndarray, divisor: jnp.ndarray) -> jnp.ndarray:
+    """IEEE division. XLA rewrites division by a constant (or a broadcast scalar) as a
+    multiplication by its reciprocal, one ulp off; a full-shape divisor behind a barrier keeps
+    true division, bit-identical to the wrapper's numpy."""
+    return x / jax.lax.optimization_barrier(divisor)
+
+
 def observation(level: LevelArrays, block_active: jnp.ndarray, ball_xy: jnp.ndarray) -> jnp.ndarray:
     """(122,) float32: the on-the-fly wrapper's observation. Object rows with columns 0-4
     divided by 600, everything clipped to [0, 1], flattened, then the 7 action points / 600."""
     rows = object_rows(level, block_active, ball_xy)
-    scale = jnp.array([C.WORLD_SIZE] * 5 + [1.0] * 4, jnp.float32)
-    rows = jnp.clip(rows / scale, 0.0, 1.0)
-    actions = action_points(level) / jnp.float32(C.WORLD_SIZE)
+    scale = jnp.broadcast_to(jnp.array([C.WORLD_SIZE] * 5 + [1.0] * 4, jnp.float32), rows.shape)
+    rows = jnp.clip(_divide_exactly(rows, scale), 0.0, 1.0)
+    points = action_points(level)
+    actions = _divide_exactly(points, jnp.full(points.shape, C.WORLD_SIZE, jnp.float32))
     return jnp.concatenate([rows.reshape(-1), actions.reshape(-1)])
 
 

@@ -1,0 +1,87 @@
+"""`vsfl simulate`, `vsfl solve`, `vsfl demo` through the real entry point."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from vsfl.game.builtin import template
+
+VSFL = [sys.executable, "-m", "vsfl.cli"]
+
+
+def run(*args, cwd=None):
+    return subprocess.run([*VSFL, *args], capture_output=True, text=True, cwd=cwd, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def level_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("lv") / "hole_hard.json"
+    template().save(path)
+    return path
+
+
+@pytest.mark.parametrize("backend", ["jax", "pymunk"])
+def test_simulate_prints_one_json_object(level_file, backend):
+    out = run("simulate", str(level_file), "--plan", "[[0.5, 1], [3.3, 0]]", "--backend", backend)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert result["solved"] is True
+    assert result["time_s"] == pytest.approx(6.25)
+    assert set(result["ball_xy"]) == {"1", "2", "3", "5"}
+    assert result["ball_xy"]["1"] == pytest.approx([126.287, 125.116], abs=0.01)
+
+
+def test_simulate_plans_file_keeps_order_and_nulls_after_solving(level_file, tmp_path):
+    plans = tmp_path / "plans.json"
+    plans.write_text(json.dumps([[], [[0.0, 1], [0.0, 0]], [[0.5, 1], [3.3, 0]]]))
+    out = run("simulate", str(level_file), "--plans", str(plans))
+    assert out.returncode == 0, out.stderr
+    results = json.loads(out.stdout)
+    assert [r["solved"] for r in results] == [False, False, True]
+    assert results[0]["time_s"] is None
+    assert results[2]["ball_xy"]["5"] is not None  # solved at 6.25 s
+
+
+@pytest.mark.parametrize(
+    "plan, message",
+    [
+        ("[[0.5, 8]]", "unknown block 8"),
+        ("[[0.5, 3]]", "block 3 is fixed"),
+        ("[[-0.1, 1]]", "negative"),
+        ("[[0.5]]", "expected [time_s, block_index]"),
+        ("[[0.5, 1]", "not valid JSON"),
+        ('{"a": 1}', "expected a list"),
+    ],
+)
+def test_simulate_rejects_bad_plans_with_one_line(level_file, plan, message):
+    out = run("simulate", str(level_file), "--plan", plan)
+    assert out.returncode == 2
+    assert message in out.stderr
+    assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
+
+
+def test_simulate_bad_files(tmp_path):
+    out = run("simulate", str(tmp_path / "missing.json"), "--plan", "[]")
+    assert out.returncode == 2 and "no such level file" in out.stderr
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"block": [], "ball": [[100, 100, -1]], "eli": [0], "dynamic": [1]}')
+    out = run("simulate", str(bad), "--plan", "[]")
+    assert out.returncode == 2 and "ball[0][2]" in out.stderr
+    two = tmp_path / "two.json"
+    two.write_text('{"block": [], "ball": [[100, 100, 5], [200, 100, 5]], "eli": [0, 0], "dynamic": [1, 1]}')
+    out = run("simulate", str(two), "--plan", "[]")
+    assert out.returncode == 2 and "--backend pymunk" in out.stderr
+    ok = run("simulate", str(two), "--plan", "[]", "--backend", "pymunk")
+    assert ok.returncode == 0 and json.loads(ok.stdout)["solved"] is True  # nothing holds the balls
+
+
+def test_demo_finds_a_plan_and_writes_png_gif_json(tmp_path):
+    out = run("demo", "-o", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    assert report["plan"] and report["jax"]["solved"] and report["pymunk"]["solved"]
+    assert len(report["plan"]) == 2  # the template needs both clicks
+    for name in ("hole_hard.png", "hole_hard_solution.gif", "hole_hard_solution.json"):
+        assert (tmp_path / name).stat().st_size > 0
