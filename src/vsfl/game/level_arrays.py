@@ -51,9 +51,7 @@ class LevelArrays:
         return tuple(self.ball.shape[:-1])
 
 
-def from_level(level: Level) -> LevelArrays:
-    """Pad a valid level. Raises `UnsupportedLevel` (one line) when the fast backend cannot
-    run it and `InvalidLevel` when it is not valid."""
+def _padded(level: Level) -> dict[str, np.ndarray]:
     level.check()
     reason = fast_backend_refusal(level)
     if reason:
@@ -63,17 +61,22 @@ def from_level(level: Level) -> LevelArrays:
     b = np.zeros((MAX_BLOCKS, 2), np.float32)
     for i, (pa, pb) in enumerate(level.blocks):
         a[i], b[i] = pa, pb
-    exists = np.arange(MAX_BLOCKS) < n
     eliminable = np.zeros(MAX_BLOCKS, bool)
     eliminable[:n] = np.asarray(level.eli[:n], bool)
-    return LevelArrays(
-        block_a=jnp.asarray(a),
-        block_b=jnp.asarray(b),
-        block_exists=jnp.asarray(exists),
-        eliminable=jnp.asarray(eliminable),
-        ball=jnp.asarray(np.asarray(level.balls[0], np.float32)),
-        num_blocks=jnp.asarray(n, jnp.int32),
-    )
+    return {
+        "block_a": a,
+        "block_b": b,
+        "block_exists": np.arange(MAX_BLOCKS) < n,
+        "eliminable": eliminable,
+        "ball": np.asarray(level.balls[0], np.float32),
+        "num_blocks": np.asarray(n, np.int32),
+    }
+
+
+def from_level(level: Level) -> LevelArrays:
+    """Pad a valid level. Raises `UnsupportedLevel` (one line) when the fast backend cannot
+    run it and `InvalidLevel` when it is not valid."""
+    return LevelArrays(**{k: jnp.asarray(v) for k, v in _padded(level).items()})
 
 
 def _short(value: np.float32) -> float:
@@ -95,10 +98,12 @@ def to_level(arrays: LevelArrays) -> Level:
 
 def stack(levels: Sequence[LevelArrays | Level]) -> LevelArrays:
     """Stack levels (Level or LevelArrays) into a batch with a leading axis."""
-    arrays = [lv if isinstance(lv, LevelArrays) else from_level(lv) for lv in levels]
-    if not arrays:
+    if not levels:
         raise ValueError("stack needs at least one level")
-    return LevelArrays(*(jnp.stack([getattr(x, f) for x in arrays]) for f in LevelArrays.__dataclass_fields__))
+    # Stack on the host: jnp.stack of thousands of arrays compiles one huge concatenate.
+    fields = LevelArrays.__dataclass_fields__
+    host = [_padded(lv) if isinstance(lv, Level) else {f: np.asarray(getattr(lv, f)) for f in fields} for lv in levels]
+    return LevelArrays(**{f: jnp.asarray(np.stack([h[f] for h in host])) for f in fields})
 
 
 def unstack(batch: LevelArrays) -> list[Level]:

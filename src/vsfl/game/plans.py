@@ -27,7 +27,7 @@ from vsfl import constants as C
 from vsfl.errors import UserError
 from vsfl.game import rules
 from vsfl.game.level import Level
-from vsfl.game.level_arrays import LevelArrays, UnsupportedLevel, from_level
+from vsfl.game.level_arrays import LevelArrays, UnsupportedLevel, from_level, stack
 from vsfl.physics import jax_sim
 from vsfl.physics.parallel import device_parallel
 from vsfl.physics.pymunk_backend import PymunkGame
@@ -181,8 +181,10 @@ def simulate_plans_jax(
     if not plans:
         return []
     parsed = [parse_plan(lv, plan, fps) for lv, plan in zip(levels, plans)]
+    arrays = list(levels)
     try:
-        arrays = [from_level(lv) for lv in levels]
+        for lv in {lv.stable_hash(): lv for lv in levels}.values():
+            from_level(lv)
     except UnsupportedLevel as exc:
         raise UserError(str(exc)) from None
     # Pad the batch (to a power of two up to 1024, then to a multiple of 1024) and the clicks
@@ -197,7 +199,7 @@ def simulate_plans_jax(
         for m, (f, b) in enumerate(clicks):
             frames[i, m], blocks[i, m] = f, b
     arrays += [arrays[0]] * (padded - len(arrays))
-    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *arrays)
+    batch = stack(arrays)
     max_frames = int(round(C.TIME_LIMIT_S * fps))
     runner = _batch_runner(max_frames, fps, solver_iterations, contact_slots)
     solve, reported = runner(batch, jnp.asarray(frames), jnp.asarray(blocks))
