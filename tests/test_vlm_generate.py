@@ -96,7 +96,7 @@ def test_schema_constrained_run_sends_the_grammar_and_parses_json(tmp_path):
     record = read_records(tmp_path / "p.jsonl")[0]
     assert record["think"] == "t" and record["images_sent"] == 0
     assert record["notes"] == ["variant variation-visual-think is visual but the model is declared text-only: no image sent"]
-    assert record["constraints"] == {"max_text_chars": 40, "radius_range": [5, 60]}
+    assert record["constraints"] == {"max_text_chars": 40, "radius_range": [5, 60], "min_blocks": 1}
 
 
 def test_run_stops_when_the_server_keeps_failing(tmp_path):
@@ -152,21 +152,24 @@ def test_holes_left_by_a_killed_concurrent_run_are_filled_first(tmp_path):
 
 
 def test_sampled_generators_write_the_same_format(tmp_path):
-    def stand_in_sampler(name: str, seed: int, n: int) -> list[Level]:
-        # deterministic, prefix-stable, with a duplicate at index 2
-        xs = [100 + seed + i for i in range(n)]
-        xs[2] = xs[1]
+    calls = []
+
+    def stand_in_sampler(name: str, seed: int, n: int, start: int) -> list[Level]:
+        # a deterministic stream whose level 2 repeats level 1
+        calls.append((start, n))
+        xs = [100 + seed + (i if i != 2 else 1) for i in range(start, start + n)]
         return [template().replace(balls=((float(x), 120.0, 20.0),)) for x in xs]
 
     pool = tmp_path / "r.jsonl"
     with PoolWriter(pool, durable=False) as writer:
         stats = generate_sampled_pool(writer, "random", seed=5, target=4, sampler=stand_in_sampler)
     assert (stats.accepted, stats.rejected) == (4, {"duplicate": 1})
+    assert calls == [(0, 4), (4, 1)]
     records = read_records(pool)
     assert {r["generator"] for r in records} == {"random"} and [r["attempt"] for r in records] == [0, 1, 3, 4]
-    with PoolWriter(pool, durable=False) as writer:  # a finished pool: nothing more to do
-        stats = generate_sampled_pool(writer, "random", seed=5, target=4, sampler=stand_in_sampler)
-    assert stats.attempts == 5
+    with PoolWriter(pool, durable=False) as writer:  # grow it: only the levels after the log's are asked for
+        stats = generate_sampled_pool(writer, "random", seed=5, target=6, sampler=stand_in_sampler)
+    assert calls[2:] == [(5, 2)] and stats.accepted == 6 and stats.attempts == 7
 
 
 def _cli(*args: str, **kwargs) -> subprocess.Popen:

@@ -13,10 +13,13 @@ from vsfl.errors import UserError
 
 GENERATORS = ("vlm", "random", "procedural-shift", "procedural-rotate")
 
-EMBEDDED_DEFAULTS = {"variant": "variation-think", "max_tokens": 400, "max_text_chars": 60, "radius": (5, 60)}
-"""Settings for the embedded Gemma 3 270M: short free-text fields, a completion cap, and a
-ball radius kept in 5..60 px (the base model otherwise writes radii like 200)."""
-REMOTE_DEFAULTS = {"variant": "variation-visual-think", "max_tokens": None, "max_text_chars": None, "radius": None}
+EMBEDDED_DEFAULTS = {"variant": "variation-think", "max_tokens": 400, "max_text_chars": 60, "radius": (5, 60),
+                     "min_blocks": 4}  # fmt: skip
+"""Settings for the embedded Gemma 3 270M: short free-text fields, a completion cap, a ball
+radius kept in 5..60 px (the base model otherwise writes radii like 200) and at least 4 blocks
+(left free it mostly writes the example's first two blocks and nothing below them)."""
+REMOTE_DEFAULTS = {"variant": "variation-visual-think", "max_tokens": None, "max_text_chars": None, "radius": None,
+                   "min_blocks": 1}  # fmt: skip
 
 
 def terminate_as_interrupt() -> None:
@@ -46,6 +49,7 @@ def model_spec_from_options(
     price_input: float | None,
     price_output: float | None,
     threads: int,
+    servers: int = 1,
 ):
     from vsfl.generators.vlm.session import ModelSpec
 
@@ -61,6 +65,7 @@ def model_spec_from_options(
         price_input=price_input,
         price_output=price_output,
         embedded_threads=threads,
+        embedded_servers=servers,
     )
 
 
@@ -78,6 +83,7 @@ TIMEOUT_OPTION = typer.Option(None, "--timeout", help="per-request timeout in se
 MAX_RETRIES_OPTION = typer.Option(6, "--max-retries", help="retries per request on 429, 5xx, timeouts")
 PRICE_INPUT_OPTION = typer.Option(None, "--price-input", help="US$ per 1M input tokens (default: known list price, else unknown)")
 PRICE_OUTPUT_OPTION = typer.Option(None, "--price-output", help="US$ per 1M output tokens")
+SERVERS_OPTION = typer.Option(1, "--servers", help="embedded llama servers run side by side (requests spread over them)")
 THREADS_OPTION = typer.Option(1, "--threads", help="CPU threads of the embedded llama server (1: on a shared 2-core machine more threads spin and run ~10x slower)")
 
 
@@ -154,6 +160,7 @@ def register(app: typer.Typer) -> None:
         max_text_chars: int | None = typer.Option(None, "--max-text-chars", help="schema bound on think/description length (structured output only; default 60 for the embedded model)"),
         radius_min: int | None = typer.Option(None, "--radius-min", help="schema bound on the ball radius (structured output only; embedded default 5)"),
         radius_max: int | None = typer.Option(None, "--radius-max", help="schema bound on the ball radius (structured output only; embedded default 60)"),
+        min_blocks: int | None = typer.Option(None, "--min-blocks", help="schema bound: at least this many blocks (structured output only; embedded default 4)"),
         max_attempts: int | None = typer.Option(None, "--max-attempts", help="stop after this many attempts in the log (default 5 N + 20)"),
         base_url: str | None = BASE_URL_OPTION,
         model: str | None = MODEL_OPTION,
@@ -166,6 +173,7 @@ def register(app: typer.Typer) -> None:
         price_input: float | None = PRICE_INPUT_OPTION,
         price_output: float | None = PRICE_OUTPUT_OPTION,
         threads: int = THREADS_OPTION,
+        servers: int = SERVERS_OPTION,
     ) -> None:  # fmt: skip
         """Fill POOL with N distinct valid levels; run it again on the same POOL to resume.
 
@@ -190,12 +198,12 @@ def register(app: typer.Typer) -> None:
                     _run_vlm(writer, progress, num=num, seed=seed, template=template, example=example,
                              example_name=example_name, temperature=temperature, max_tokens=max_tokens,
                              max_text_chars=max_text_chars, radius_min=radius_min, radius_max=radius_max,
-                             max_attempts=max_attempts if max_attempts is not None else 5 * num + 20,
+                             min_blocks=min_blocks, max_attempts=max_attempts if max_attempts is not None else 5 * num + 20,
                              spec=model_spec_from_options(
                                  base_url=base_url, model=model, api_key_env=api_key_env, vision=vision,
                                  structured=structured, concurrency=concurrency, timeout=timeout,
                                  max_retries=max_retries, price_input=price_input, price_output=price_output,
-                                 threads=threads))  # fmt: skip
+                                 threads=threads, servers=servers))  # fmt: skip
                 else:
                     from vsfl.generators.vlm.run import generate_sampled_pool
 
@@ -214,7 +222,8 @@ def register(app: typer.Typer) -> None:
 
 def _run_vlm(writer: Any, progress: _Progress, *, num: int, seed: int, template: str | None, example: Path | None,
              example_name: str | None, temperature: float, max_tokens: int | None, max_text_chars: int | None,
-             radius_min: int | None, radius_max: int | None, max_attempts: int, spec: Any) -> None:  # fmt: skip
+             radius_min: int | None, radius_max: int | None, min_blocks: int | None, max_attempts: int,
+             spec: Any) -> None:  # fmt: skip
     from vsfl.game.builtin import TEMPLATE_NAME, template as builtin_template
     from vsfl.game.level import Level
     from vsfl.generators.vlm.prompts import get_variant
@@ -230,6 +239,8 @@ def _run_vlm(writer: Any, progress: _Progress, *, num: int, seed: int, template:
         example_level, name = Level.load(example).check(str(example)), example_name or example.stem
     radius = defaults["radius"] or FULL_RADIUS_RANGE
     radius = (radius_min if radius_min is not None else radius[0], radius_max if radius_max is not None else radius[1])
+    if min_blocks is not None and not 1 <= min_blocks <= 11:
+        raise UserError(f"--min-blocks must be in [1, 11], got {min_blocks}")
     if not 1 <= radius[0] <= radius[1]:
         raise UserError(f"the radius bounds must satisfy 1 <= --radius-min <= --radius-max, got {radius}")
     settings = VlmGenerationSettings(
@@ -240,6 +251,7 @@ def _run_vlm(writer: Any, progress: _Progress, *, num: int, seed: int, template:
         max_tokens=max_tokens if max_tokens is not None else defaults["max_tokens"],
         max_text_chars=max_text_chars if max_text_chars is not None else defaults["max_text_chars"],
         radius_range=radius,
+        min_blocks=min_blocks if min_blocks is not None else defaults["min_blocks"],
         seed=seed,
     )
     with open_model(spec, seed=seed) as session:

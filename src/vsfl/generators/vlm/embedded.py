@@ -110,7 +110,7 @@ class EmbeddedServer:
 
     Use as a context manager; `base_url` is ``http://127.0.0.1:PORT/v1`` while it runs. The
     server's output goes to `log_path` (in the cache), whose last line is quoted when it fails
-    to start. n_threads: CPU threads for llama.cpp; n_ctx: context length in tokens.
+    to start (it is removed after a clean stop). n_threads: CPU threads for llama.cpp; n_ctx: context length in tokens.
     """
 
     def __init__(self, *, n_threads: int = 1, n_ctx: int = 2048, startup_timeout_s: float = 120.0):
@@ -120,7 +120,7 @@ class EmbeddedServer:
         self.host = "127.0.0.1"
         self.port: int | None = None
         self.process: subprocess.Popen | None = None
-        self.log_path = cache_dir() / "logs" / "llama-server.log"
+        self.log_path = cache_dir() / "logs" / "llama-server.log"  # per port once started
 
     @property
     def base_url(self) -> str:
@@ -132,6 +132,7 @@ class EmbeddedServer:
         require_embedded()
         model = model_path()
         self.port = free_port(self.host)
+        self.log_path = cache_dir() / "logs" / f"llama-server-{self.port}.log"
         self.log_path.parent.mkdir(parents=True, exist_ok=True)
         command = [
             sys.executable, "-m", "llama_cpp.server",
@@ -182,14 +183,16 @@ class EmbeddedServer:
     def stop(self) -> None:
         """Terminate the server (SIGTERM, then SIGKILL after 10 s); safe to call twice."""
         process, self.process = self.process, None
-        if process is None or process.poll() is not None:
+        if process is None:
             return
-        process.terminate()
-        try:
-            process.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout=10)
+        if process.poll() is None:
+            process.terminate()
+            try:
+                process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait(timeout=10)
+            self.log_path.unlink(missing_ok=True)  # a clean run's log is of no further use
 
     def __enter__(self) -> EmbeddedServer:
         return self.start()

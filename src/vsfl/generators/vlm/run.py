@@ -54,8 +54,9 @@ class VlmGenerationSettings:
 
     variant: prompt variant name; example / example_name: the in-context example;
     temperature: sampling temperature (the thesis: 1.0); max_tokens: completion limit (None:
-    the server's); max_text_chars / radius_range: schema bounds on think/description length and
-    on the ball radius (structured dialects only); seed: run seed, see `attempt_seed`.
+    the server's); max_text_chars / radius_range / min_blocks: schema bounds on think/description
+    length, on the ball radius and on the number of blocks (structured dialects only); seed: run
+    seed, see `attempt_seed`.
     """
 
     variant: str
@@ -65,6 +66,7 @@ class VlmGenerationSettings:
     max_tokens: int | None = None
     max_text_chars: int | None = None
     radius_range: tuple[int, int] = FULL_RADIUS_RANGE
+    min_blocks: int = 1
     seed: int = 0
 
 
@@ -155,7 +157,9 @@ def generate_vlm_pool(
     )
     schema = None
     if json_reply:
-        schema = generator_reply_schema(variant.think, settings.max_text_chars, settings.radius_range)
+        schema = generator_reply_schema(
+            variant.think, settings.max_text_chars, settings.radius_range, settings.min_blocks
+        )
     example_hash = settings.example.stable_hash()
     common = {
         "generator": "vlm", "variant": variant.name, "model": endpoint.model, "base_url": session.base_url_label,
@@ -163,7 +167,8 @@ def generate_vlm_pool(
         "example_name": settings.example_name, "example_hash": example_hash, "images_sent": prompt.images_sent,
         "notes": list(prompt.notes),
         "sampling": dict(endpoint.sampling) or None,
-        "constraints": {"max_text_chars": settings.max_text_chars, "radius_range": list(settings.radius_range)}
+        "constraints": {"max_text_chars": settings.max_text_chars, "radius_range": list(settings.radius_range),
+                        "min_blocks": settings.min_blocks}
         if json_reply else None,
     }  # fmt: skip
     _check_same_run(writer, common)
@@ -230,6 +235,10 @@ def generate_vlm_pool(
     return writer.stats
 
 
+MAX_SAMPLER_ROUNDS = 20
+"""A sampled pool stops after this many batches even when duplicates keep it short."""
+
+
 def generate_sampled_pool(
     writer: PoolWriter,
     generator: str,
@@ -237,14 +246,14 @@ def generate_sampled_pool(
     seed: int,
     target: int,
     on_record: OnRecord | None = None,
-    sampler: Callable[[str, int, int], list[Level]] | None = None,
+    sampler: Callable[[str, int, int, int], list[Level]] | None = None,
 ) -> PoolStats:
     """Write levels of the non-VLM `generator` until the pool holds `target` distinct levels.
 
-    sampler(name, seed, n) -> n levels, deterministic (default `vsfl.generators.sample_levels`);
-    level i is attempt i, so a resumed run skips the attempts already in the log. When
-    duplicates leave the pool short, n doubles (up to 4 times), which relies on the sampler's
-    first n levels not depending on n.
+    sampler(name, seed, n, start) -> the levels start .. start+n-1 of the generator's
+    deterministic stream (default `vsfl.generators.sample_levels`). Level i of the stream is
+    attempt i, so a resumed run asks only for the levels after those in the log. Duplicates
+    leave the pool short, so batches go on (at most `MAX_SAMPLER_ROUNDS`) until it is full.
     """
     if sampler is None:
         try:
@@ -253,27 +262,26 @@ def generate_sampled_pool(
             raise UserError(f"the {generator} generator is unavailable: vsfl.generators.sample_levels ({exc})") from None
     common = {"generator": generator, "variant": None, "model": None}
     _check_same_run(writer, common)
-    n = target
-    for _ in range(5):
+    start = writer.next_attempt
+    for _ in range(MAX_SAMPLER_ROUNDS):
         if writer.accepted >= target:
             break
-        levels = sampler(generator, seed, n)
-        for attempt, level in enumerate(levels):
-            if writer.accepted >= target:
-                break
+        levels = sampler(generator, seed, target - writer.accepted, start)
+        for offset, level in enumerate(levels):
+            attempt = start + offset
             if attempt in writer.done_attempts:
                 continue
             record = dict(common, attempt=attempt, seed=seed)
             problems = level.validate()
             if problems:
                 record.update(status="rejected", reason="invalid_level", detail="; ".join(map(str, problems)),
-                              level=None, level_hash=None)
+                              level=None, level_hash=None)  # fmt: skip
             else:
                 record.update(status="accepted", reason=None, detail=None, level=level.to_dict(),
-                              level_hash=level.stable_hash())
+                              level_hash=level.stable_hash())  # fmt: skip
             record["created_at"] = utc_now()
             record = writer.add(record)
             if on_record is not None:
                 on_record(record, writer)
-        n *= 2
+        start += len(levels)
     return writer.stats

@@ -31,8 +31,9 @@ FULL_RADIUS_RANGE = (1, int(WORLD_SIZE // 2))
 """Every radius `Level.validate()` accepts."""
 
 
-def level_schema(radius_range: tuple[int, int] = FULL_RADIUS_RANGE) -> dict[str, Any]:
-    """The per-block config form as a JSON schema; the ball's radius in `radius_range` (px)."""
+def level_schema(radius_range: tuple[int, int] = FULL_RADIUS_RANGE, min_blocks: int = 1) -> dict[str, Any]:
+    """The per-block config form as a JSON schema; the ball's radius in `radius_range` (px),
+    `min_blocks` to 11 blocks."""
     point = _fixed_array([_coordinate(), _coordinate()])
     block = _fixed_array([_fixed_array([point, point]), {"type": "integer", "enum": [0, 1]}])
     radius = {"type": "integer", "minimum": int(radius_range[0]), "maximum": int(radius_range[1])}
@@ -40,7 +41,7 @@ def level_schema(radius_range: tuple[int, int] = FULL_RADIUS_RANGE) -> dict[str,
     return {
         "type": "object",
         "properties": {
-            "block": {"type": "array", "items": block, "minItems": 1, "maxItems": MAX_BLOCKS_IN_REPLY},
+            "block": {"type": "array", "items": block, "minItems": int(min_blocks), "maxItems": MAX_BLOCKS_IN_REPLY},
             "ball": {"type": "array", "items": ball, "minItems": 1, "maxItems": 1},
         },
         "required": ["block", "ball"],
@@ -56,7 +57,10 @@ def _text(max_chars: int | None) -> dict[str, Any]:
 
 
 def generator_reply_schema(
-    think: bool, max_text_chars: int | None = None, radius_range: tuple[int, int] = FULL_RADIUS_RANGE
+    think: bool,
+    max_text_chars: int | None = None,
+    radius_range: tuple[int, int] = FULL_RADIUS_RANGE,
+    min_blocks: int = 1,
 ) -> dict[str, Any]:
     """``{"think"?, "description", "new_game_config"}`` in that order (order matters to
     grammar-constrained decoders: the model thinks before it writes the config)."""
@@ -64,7 +68,7 @@ def generator_reply_schema(
     if think:
         properties["think"] = _text(max_text_chars)
     properties["description"] = _text(max_text_chars)
-    properties["new_game_config"] = level_schema(radius_range)
+    properties["new_game_config"] = level_schema(radius_range, min_blocks)
     return {"type": "object", "properties": properties, "required": list(properties), "additionalProperties": False}
 
 

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import threading
 from collections.abc import Iterator
+from typing import Any
 
 from vsfl.errors import UserError
 from vsfl.generators.vlm.client import ChatClient, Endpoint, Pricing, default_pricing
@@ -26,7 +28,8 @@ class ModelSpec:
     vision None: auto (True for `SEEING_MODEL_PREFIXES`, False otherwise and for the embedded
     model). structured "auto": gbnf for the embedded model, none (free text, the thesis'
     tags) for a remote one. price_input / price_output: US$ per 1M tokens, overriding
-    `default_pricing`.
+    `default_pricing`. embedded_threads / embedded_servers: CPU threads per embedded llama
+    server, and how many such servers to run side by side (requests are spread over them).
     """
 
     base_url: str | None = None
@@ -40,10 +43,31 @@ class ModelSpec:
     price_input: float | None = None
     price_output: float | None = None
     embedded_threads: int = 1
+    embedded_servers: int = 1
 
     @property
     def embedded(self) -> bool:
         return self.base_url is None
+
+
+class BalancedClient:
+    """Spreads `complete` calls over several `ChatClient`s (one per embedded server): each call
+    goes to the client with the fewest calls in flight. Thread-safe."""
+
+    def __init__(self, clients: list[ChatClient]):
+        self.clients = clients
+        self._busy = [0] * len(clients)
+        self._lock = threading.Lock()
+
+    def complete(self, *args: Any, **kwargs: Any) -> Any:
+        with self._lock:
+            index = min(range(len(self.clients)), key=self._busy.__getitem__)
+            self._busy[index] += 1
+        try:
+            return self.clients[index].complete(*args, **kwargs)
+        finally:
+            with self._lock:
+                self._busy[index] -= 1
 
 
 @dataclasses.dataclass
@@ -51,7 +75,7 @@ class ModelSession:
     """A ready client; `base_url_label` is what records store (``embedded`` for vsfl's own
     server, whose port changes every run)."""
 
-    client: ChatClient
+    client: ChatClient | BalancedClient
     endpoint: Endpoint
     base_url_label: str
     embedded: bool
@@ -95,13 +119,22 @@ def open_model(spec: ModelSpec, *, seed: int = 0) -> Iterator[ModelSession]:
     if spec.structured == "none":
         raise UserError("the embedded model is a base model: it needs schema-constrained replies (not --structured none)")
     require_embedded()
-    with EmbeddedServer(n_threads=spec.embedded_threads) as server:
-        endpoint = embedded_endpoint(
-            server.base_url,
-            concurrency=spec.concurrency if spec.concurrency is not None else 1,
-            timeout_s=spec.timeout_s if spec.timeout_s is not None else 600.0,
-        )
-        if spec.structured not in ("auto", endpoint.structured):
-            endpoint = dataclasses.replace(endpoint, structured=spec.structured)
-        client = ChatClient(endpoint, seed=seed)
-        yield ModelSession(client, endpoint, "embedded", embedded=True)
+    if spec.embedded_servers < 1:
+        raise UserError(f"the number of embedded servers must be >= 1, got {spec.embedded_servers}")
+    with contextlib.ExitStack() as stack:
+        servers = [stack.enter_context(EmbeddedServer(n_threads=spec.embedded_threads))
+                   for _ in range(spec.embedded_servers)]  # fmt: skip
+        endpoints = []
+        for server in servers:
+            endpoint = embedded_endpoint(
+                server.base_url,
+                concurrency=spec.concurrency if spec.concurrency is not None else 1,
+                timeout_s=spec.timeout_s if spec.timeout_s is not None else 600.0,
+            )
+            if spec.structured not in ("auto", endpoint.structured):
+                endpoint = dataclasses.replace(endpoint, structured=spec.structured)
+            endpoints.append(endpoint)
+        clients = [ChatClient(endpoint, seed=seed + i) for i, endpoint in enumerate(endpoints)]
+        client = clients[0] if len(clients) == 1 else BalancedClient(clients)
+        total = dataclasses.replace(endpoints[0], concurrency=sum(e.concurrency for e in endpoints))
+        yield ModelSession(client, total, "embedded", embedded=True)
