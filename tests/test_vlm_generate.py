@@ -254,3 +254,17 @@ def test_cli_random_generator_pool(tmp_path):
     levels = load_pool(pool)
     assert len(levels) == 5 and len({lv.stable_hash() for lv in levels}) == 5
     assert {r["generator"] for r in read_records(pool)} == {"random"}
+
+
+def test_cli_rerun_of_a_full_pool_makes_no_request(tmp_path):
+    from vsfl.cli import app
+
+    pool = str(tmp_path / "p.jsonl")
+    with FakeOpenAIServer(levels_by_request) as server:
+        args = ["generate", "--base-url", server.base_url, "--model", "fake-model", "--api-key-env", "", "-n", "3",
+                "--concurrency", "1", "-o", pool]  # fmt: skip
+        assert CliRunner().invoke(app, args).exit_code == 0
+        requests = server.count
+        again = CliRunner().invoke(app, args)
+    assert again.exit_code == 0 and server.count == requests == 3
+    assert "accepted: 3 / 3 wanted  (+0 this run)" in again.output

@@ -254,5 +254,7 @@ def _run_vlm(writer: Any, progress: _Progress, *, num: int, seed: int, template:
         min_blocks=min_blocks if min_blocks is not None else defaults["min_blocks"],
         seed=seed,
     )
+    if writer.accepted >= num or writer.stats.attempts >= max_attempts:
+        return  # nothing to do: no model to start
     with open_model(spec, seed=seed) as session:
         generate_vlm_pool(writer, session, settings, target=num, max_attempts=max_attempts, on_record=progress.update)
