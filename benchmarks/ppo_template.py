@@ -1,0 +1,76 @@
+"""Learning works: plain PPO (Table C.1 settings) on the thesis template until a target success.
+
+    python benchmarks/ppo_template.py --out runs/ppo-template [--steps 5000000] [--lr 2.5e-4]
+
+After every chunk it evaluates the policy on the template: greedy (one episode: the game is
+deterministic) and stochastic (256 sampled episodes), prints both with the training steps and
+wall-clock minutes, appends them to <out>/eval.jsonl, and stops once both reach --target.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+
+from vsfl.game.builtin import template
+from vsfl.game.level_arrays import from_level
+from vsfl.ppo.config import PPOConfig
+from vsfl.ppo.driver import run_training
+from vsfl.ppo.scoring import make_evaluate
+from vsfl.ppo.train import make_trainer
+
+
+class Reached(Exception):
+    pass
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--steps", type=int, default=5_000_000)
+    parser.add_argument("--lr", type=float, default=None)
+    parser.add_argument("--epochs", type=int, default=None)
+    parser.add_argument("--chunk", type=int, default=5)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--target", type=float, default=0.9)
+    parser.add_argument("--resume", action="store_true")
+    args = parser.parse_args()
+    changes = {"total_timesteps": args.steps, "iterations_per_chunk": args.chunk}
+    if args.lr is not None:
+        changes["learning_rate"] = args.lr
+    if args.epochs is not None:
+        changes["update_epochs"] = args.epochs
+    config = PPOConfig().replace(**changes)
+    trainer = make_trainer(config)
+    level = jax.tree.map(lambda x: x[None], from_level(template()))
+    greedy = jax.jit(make_evaluate(config.env_params(), trainer.networks, greedy=True), static_argnums=3)
+    stochastic = jax.jit(make_evaluate(config.env_params(), trainer.networks, greedy=False), static_argnums=3)
+    started = time.perf_counter()
+
+    def on_chunk(state, metrics, iteration):
+        params = jax.tree.map(lambda x: x[0], state.runner.params)
+        g = float(greedy(params, jax.random.PRNGKey(iteration), level, 1)[0])
+        s = float(stochastic(params, jax.random.PRNGKey(iteration), level, 256)[0])
+        minutes = (time.perf_counter() - started) / 60
+        line = {"iteration": iteration, "train_steps": int(state.runner.train_steps[0]), "minutes": minutes,
+                "greedy_success": g, "stochastic_success": s,
+                "train_success": float(metrics["charts/success_rate"][0, -1]),
+                "epochs_run": float(metrics["losses/epochs_run"][0, -1])}
+        print(json.dumps(line), flush=True)
+        with open(f"{args.out}/eval.jsonl", "a") as f:
+            f.write(json.dumps(line) + "\n")
+        if g >= args.target and s >= args.target:
+            raise Reached
+
+    try:
+        run_training(trainer, args.out, seeds=[args.seed], resume=args.resume, progress=False, on_chunk=on_chunk,
+                     run_info={"method": "ppo", "level_source": "template"})
+    except Reached:
+        print("reached the target", flush=True)
+
+
+if __name__ == "__main__":
+    main()
