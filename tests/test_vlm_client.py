@@ -80,9 +80,8 @@ def test_timeout_is_retried():
 
 
 def test_retries_run_out_with_a_one_line_error():
-    with FakeOpenAIServer(error(503, "overloaded\nplease wait")) as server:
-        with pytest.raises(RequestFailed) as caught:
-            ChatClient(endpoint(server, max_retries=2)).complete(MESSAGES, temperature=1.0)
+    with FakeOpenAIServer(error(503, "overloaded\nplease wait")) as server, pytest.raises(RequestFailed) as caught:
+        ChatClient(endpoint(server, max_retries=2)).complete(MESSAGES, temperature=1.0)
     assert str(caught.value) == "HTTP 503: overloaded please wait (gave up after 3 tries)"
     assert caught.value.attempts == 3 and server.count == 3
 
@@ -151,7 +150,9 @@ def test_sampling_fields_are_sent():
 
 def test_images_go_only_to_seeing_models():
     picture = Image.new("RGB", (30, 30), (255, 0, 0))
-    prompt = build_generator_prompt("variation-visual", template(), vision=True, json_reply=False, example_image=picture)
+    prompt = build_generator_prompt(
+        "variation-visual", template(), vision=True, json_reply=False, example_image=picture
+    )
     with FakeOpenAIServer(reply("x")) as server:
         ChatClient(endpoint(server, vision=True)).complete(prompt.messages, temperature=1.0)
         with pytest.raises(ValueError, match="declared text-only"):

@@ -28,7 +28,9 @@ needs_extra = pytest.mark.skipif(
 
 def _pretend_missing(monkeypatch, module: str) -> None:
     real = importlib.util.find_spec
-    monkeypatch.setattr(embedded.importlib.util, "find_spec", lambda name, *a: None if name == module else real(name, *a))
+    monkeypatch.setattr(
+        embedded.importlib.util, "find_spec", lambda name, *a: None if name == module else real(name, *a)
+    )
 
 
 def test_missing_extra_is_a_one_line_error_naming_what_to_install(monkeypatch):
@@ -50,9 +52,8 @@ def test_cli_without_base_url_and_without_the_extra(monkeypatch, tmp_path):
 
 
 def test_embedded_model_refuses_vision_and_free_text():
-    with pytest.raises(UserError, match="text-only"):
-        with open_model(ModelSpec(vision=True)):
-            pass
+    with pytest.raises(UserError, match="text-only"), open_model(ModelSpec(vision=True)):
+        pass
     with pytest.raises(UserError, match="needs schema-constrained replies"):
         with open_model(ModelSpec(structured="none")):
             pass
@@ -76,7 +77,9 @@ def test_embedded_server_generates_a_parsed_level_and_stops(tmp_path):
     for record in records:
         assert record["model"] == "gemma-3-270m-q4_k_m" and record["base_url"] == "embedded"
         assert record["images_sent"] == 0
-        assert record["notes"] == ["variant variation-visual-think is visual but the model is declared text-only: no image sent"]
+        assert record["notes"] == [
+            "variant variation-visual-think is visual but the model is declared text-only: no image sent"
+        ]
         # The grammar held: compact JSON in the schema's key order.
         assert record["raw_reply"].startswith('{"think":"')
         reply = json.loads(record["raw_reply"])

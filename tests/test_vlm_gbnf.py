@@ -48,7 +48,7 @@ def grammar_regex(grammar: str) -> re.Pattern:
 @pytest.mark.parametrize(("low", "high"), [(0, 600), (1, 300), (5, 60), (0, 9), (7, 7), (10, 99), (95, 105), (1, 100)])
 def test_integer_range_matches_exactly_the_range(low, high):
     pattern = re.compile(gbnf_expression_to_regex(integer_range(low, high)))
-    matched = [n for n in range(0, 1200) if pattern.fullmatch(str(n))]
+    matched = [n for n in range(1200) if pattern.fullmatch(str(n))]
     assert matched == list(range(low, high + 1))
     assert not pattern.fullmatch("007") and not pattern.fullmatch("-1")
 
@@ -93,7 +93,7 @@ def test_rule_names_are_valid_gbnf_and_all_defined():
                    level_schema()):  # fmt: skip
         grammar = schema_to_gbnf(schema)
         rules = dict(line.split(" ::= ", 1) for line in grammar.strip().splitlines())
-        assert list(rules)[0] == "root"
+        assert next(iter(rules)) == "root"
         assert all(re.fullmatch(r"[A-Za-z0-9-]+", name) for name in rules)
         for body in rules.values():
             bare = re.sub(r'"(?:[^"\\]|\\.)*"|\[[^\]]*\]|\{\d+,\d+\}', " ", body)

@@ -59,7 +59,11 @@ def test_every_reply_becomes_a_record_with_its_reason(tmp_path):
     assert [r["seed"] for r in log] == [attempt_seed(3, a) for a in range(6)]
     first = log[0]
     assert first["variant"] == "variation" and first["model"] == "fake-model" and first["temperature"] == 1.0
-    assert first["raw_reply"] == level_reply_text(0) and first["think"] == "move the ball by 0" and first["description"] == "variation 0"
+    assert (
+        first["raw_reply"] == level_reply_text(0)
+        and first["think"] == "move the ball by 0"
+        and first["description"] == "variation 0"
+    )
     assert (first["prompt_tokens"], first["completion_tokens"]) == (1000, 100)
     assert first["cost_usd"] == pytest.approx(1000 * 2e-6 + 100 * 8e-6)
     assert first["images_sent"] == 0 and first["request_attempts"] == 1 and first["latency_s"] >= 0
@@ -87,15 +91,16 @@ def test_schema_constrained_run_sends_the_grammar_and_parses_json(tmp_path):
     answer = json.dumps({"think": "t", "description": "d", "new_game_config": config})
     settings = VlmGenerationSettings(variant="variation-visual-think", example=template(), max_tokens=300,
                                      max_text_chars=40, radius_range=(5, 60))  # fmt: skip
-    with FakeOpenAIServer(reply(answer)) as server:
-        with PoolWriter(tmp_path / "p.jsonl") as writer:
-            generate_vlm_pool(writer, session_for(server, structured="gbnf"), settings, target=1, max_attempts=3)
+    with FakeOpenAIServer(reply(answer)) as server, PoolWriter(tmp_path / "p.jsonl") as writer:
+        generate_vlm_pool(writer, session_for(server, structured="gbnf"), settings, target=1, max_attempts=3)
     body = server.requests[0]
     assert body["grammar"].startswith("root ::= ") and body["max_tokens"] == 300
     assert isinstance(body["messages"][0]["content"], str)  # text-only model: no image
     record = read_records(tmp_path / "p.jsonl")[0]
     assert record["think"] == "t" and record["images_sent"] == 0
-    assert record["notes"] == ["variant variation-visual-think is visual but the model is declared text-only: no image sent"]
+    assert record["notes"] == [
+        "variant variation-visual-think is visual but the model is declared text-only: no image sent"
+    ]
     assert record["constraints"] == {"max_text_chars": 40, "radius_range": [5, 60], "min_blocks": 1}
 
 
@@ -108,9 +113,8 @@ def test_run_stops_when_the_server_keeps_failing(tmp_path):
 
 
 def test_attempt_budget_caps_a_run(tmp_path):
-    with FakeOpenAIServer(reply("garbage")) as server:
-        with PoolWriter(tmp_path / "p.jsonl") as writer:
-            stats = generate_vlm_pool(writer, session_for(server), SETTINGS, target=5, max_attempts=4)
+    with FakeOpenAIServer(reply("garbage")) as server, PoolWriter(tmp_path / "p.jsonl") as writer:
+        stats = generate_vlm_pool(writer, session_for(server), SETTINGS, target=5, max_attempts=4)
     assert (stats.attempts, stats.accepted, stats.rejected["no_config"]) == (4, 0, 4)
     assert server.count == 4
 
@@ -120,7 +124,10 @@ def test_resume_refuses_other_settings(tmp_path):
         with PoolWriter(tmp_path / "p.jsonl") as writer:
             generate_vlm_pool(writer, session_for(server), SETTINGS, target=1, max_attempts=3)
         other = VlmGenerationSettings(variant="naive", example=template())
-        with PoolWriter(tmp_path / "p.jsonl") as writer, pytest.raises(UserError, match="made with variant='variation'"):
+        with (
+            PoolWriter(tmp_path / "p.jsonl") as writer,
+            pytest.raises(UserError, match="made with variant='variation'"),
+        ):
             generate_vlm_pool(writer, session_for(server), other, target=2, max_attempts=3)
 
 
@@ -143,7 +150,9 @@ def test_holes_left_by_a_killed_concurrent_run_are_filled_first(tmp_path):
         log_path = default_log_path(pool)
         lines = log_path.read_text().splitlines(keepends=True)
         log_path.write_text("".join(lines[:2] + lines[3:]))  # attempt 2 never finished
-        pool.write_text("".join(line for line in pool.read_text().splitlines(keepends=True) if '"attempt":2,' not in line))
+        pool.write_text(
+            "".join(line for line in pool.read_text().splitlines(keepends=True) if '"attempt":2,' not in line)
+        )
         before = server.count
         with PoolWriter(pool) as writer:
             generate_vlm_pool(writer, session_for(server), SETTINGS, target=4, max_attempts=10)
@@ -218,9 +227,11 @@ def test_cli_dead_server_is_one_line_and_exit_2(tmp_path):
         port = sock.getsockname()[1]
     proc = _cli("generate", "--base-url", f"http://127.0.0.1:{port}/v1", "--model", "m", "-n", "1",
                 "-o", str(tmp_path / "p.jsonl"))  # fmt: skip
-    out, err = proc.communicate(timeout=120)
+    _, err = proc.communicate(timeout=120)
     assert proc.returncode == 2
-    assert err.strip() == f"vsfl: error: cannot reach the model server at http://127.0.0.1:{port}/v1: connection refused"
+    assert (
+        err.strip() == f"vsfl: error: cannot reach the model server at http://127.0.0.1:{port}/v1: connection refused"
+    )
 
 
 def test_cli_summary_lists_rejections_and_exits_1_when_short(tmp_path):

@@ -104,7 +104,9 @@ def test_visual_variant_attaches_png_only_for_a_seeing_model():
     assert blind.images_sent == 0
     assert isinstance(blind.messages[0]["content"], str)
     assert "attached image" not in blind.text
-    assert blind.notes == ("variant variation-visual-think is visual but the model is declared text-only: no image sent",)
+    assert blind.notes == (
+        "variant variation-visual-think is visual but the model is declared text-only: no image sent",
+    )
 
 
 def test_non_visual_variant_never_attaches_an_image():

@@ -72,19 +72,31 @@ def model_spec_from_options(
 BASE_URL_OPTION = typer.Option(
     None, "--base-url", help="OpenAI-compatible endpoint, e.g. https://api.openai.com/v1 or http://127.0.0.1:8000/v1; "
     "default: vsfl's embedded Gemma 3 270M (needs the vlm-local extra)")  # fmt: skip
-MODEL_OPTION = typer.Option(None, "--model", help="model name on that server (required with --base-url), e.g. gpt-4.1-2025-04-14")
+MODEL_OPTION = typer.Option(
+    None, "--model", help="model name on that server (required with --base-url), e.g. gpt-4.1-2025-04-14"
+)
 API_KEY_ENV_OPTION = typer.Option("OPENAI_API_KEY", "--api-key-env", help="environment variable that holds the API key")
 VISION_OPTION = typer.Option(None, "--vision/--no-vision", help="declare whether the model can see images "
                              "(default: yes for gpt-4.1/gpt-4o/gpt-5/o3/o4, no otherwise; never for the embedded model)")  # fmt: skip
 STRUCTURED_OPTION = typer.Option("auto", "--structured", help="structured output: auto | openai | llama-cpp | gbnf | none "
                                  "(auto: gbnf for the embedded model, none = the thesis' tags elsewhere)")  # fmt: skip
-CONCURRENCY_OPTION = typer.Option(None, "--concurrency", help="requests in flight (default 4; 1 for the embedded model)")
+CONCURRENCY_OPTION = typer.Option(
+    None, "--concurrency", help="requests in flight (default 4; 1 for the embedded model)"
+)
 TIMEOUT_OPTION = typer.Option(None, "--timeout", help="per-request timeout in seconds (default 120; 600 embedded)")
 MAX_RETRIES_OPTION = typer.Option(6, "--max-retries", help="retries per request on 429, 5xx, timeouts")
-PRICE_INPUT_OPTION = typer.Option(None, "--price-input", help="US$ per 1M input tokens (default: known list price, else unknown)")
+PRICE_INPUT_OPTION = typer.Option(
+    None, "--price-input", help="US$ per 1M input tokens (default: known list price, else unknown)"
+)
 PRICE_OUTPUT_OPTION = typer.Option(None, "--price-output", help="US$ per 1M output tokens")
-SERVERS_OPTION = typer.Option(1, "--servers", help="embedded llama servers run side by side (requests spread over them)")
-THREADS_OPTION = typer.Option(1, "--threads", help="CPU threads of the embedded llama server (1: on a shared 2-core machine more threads spin and run ~10x slower)")
+SERVERS_OPTION = typer.Option(
+    1, "--servers", help="embedded llama servers run side by side (requests spread over them)"
+)
+THREADS_OPTION = typer.Option(
+    1,
+    "--threads",
+    help="CPU threads of the embedded llama server (1: on a shared 2-core machine more threads spin and run ~10x slower)",
+)
 
 
 def _summary_lines(stats: Any, *, target: int, accepted: int, before_attempts: int, before_accepted: int,
@@ -112,7 +124,14 @@ class _Progress:
 
     def __init__(self, target: int, already: int, every: int = 10):
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         self.console = Console(stderr=True)
         self.every = every
@@ -224,7 +243,8 @@ def _run_vlm(writer: Any, progress: _Progress, *, num: int, seed: int, template:
              example_name: str | None, temperature: float, max_tokens: int | None, max_text_chars: int | None,
              radius_min: int | None, radius_max: int | None, min_blocks: int | None, max_attempts: int,
              spec: Any) -> None:  # fmt: skip
-    from vsfl.game.builtin import TEMPLATE_NAME, template as builtin_template
+    from vsfl.game.builtin import TEMPLATE_NAME
+    from vsfl.game.builtin import template as builtin_template
     from vsfl.game.level import Level
     from vsfl.generators.vlm.prompts import get_variant
     from vsfl.generators.vlm.run import VlmGenerationSettings, generate_vlm_pool

@@ -51,7 +51,14 @@ def register(app: typer.Typer) -> None:
         """Score every level of POOL from 1 to 100 with a VLM (temperature 0.4) and plot the
         histogram (thesis Figure 5.9). Run again to resume."""
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         from vsfl.generators.vlm.evaluate import default_scores_path, plot_score_histogram, score_levels, score_summary
         from vsfl.generators.vlm.pool import load_pool
@@ -114,5 +121,7 @@ def register(app: typer.Typer) -> None:
             figure = plot_score_histogram(values, histogram or scores_path.with_suffix(".png"), model=model_name)
             typer.echo(f"histogram: {figure}")
         if totals["prompt"] or totals["completion"]:
-            cost = f"${totals['cost']:.4f}" + (f" + unknown for {totals['unknown_cost']}" if totals["unknown_cost"] else "")
+            cost = f"${totals['cost']:.4f}" + (
+                f" + unknown for {totals['unknown_cost']}" if totals["unknown_cost"] else ""
+            )
             typer.echo(f"tokens this run: {totals['prompt']} in, {totals['completion']} out; cost {cost}")

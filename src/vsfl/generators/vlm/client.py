@@ -161,7 +161,9 @@ def structured_output_fields(dialect: str, schema: dict[str, Any] | None, name: 
     if schema is None or dialect == "none":
         return {}
     if dialect == "openai":
-        return {"response_format": {"type": "json_schema", "json_schema": {"name": name, "schema": schema, "strict": False}}}
+        return {
+            "response_format": {"type": "json_schema", "json_schema": {"name": name, "schema": schema, "strict": False}}
+        }
     if dialect == "llama-cpp":
         return {"response_format": {"type": "json_object", "schema": schema}}
     if dialect == "gbnf":
@@ -233,7 +235,9 @@ class ChatClient:
         except openai.APIConnectionError as exc:
             raise UserError(f"cannot reach the model server at {self.endpoint.base_url}: {_cause(exc)}") from None
         except openai.AuthenticationError as exc:
-            raise UserError(f"the model server at {self.endpoint.base_url} refused the API key: {_status_line(exc)}") from None
+            raise UserError(
+                f"the model server at {self.endpoint.base_url} refused the API key: {_status_line(exc)}"
+            ) from None
         except openai.APIStatusError:
             return  # it answers; /models may just be unsupported
 

@@ -170,7 +170,9 @@ def parse_generation_reply(text: str | None) -> GenerationParse:
         level, reason, detail = level_from_config(data)
         return GenerationParse(think, description, level, reason, detail)
     keys = ", ".join(sorted(map(str, data))[:5]) or "none"
-    return GenerationParse(think, description, None, "no_config", f"the JSON reply has no new_game_config (keys: {keys})")
+    return GenerationParse(
+        think, description, None, "no_config", f"the JSON reply has no new_game_config (keys: {keys})"
+    )
 
 
 def _text_field(value: Any) -> str | None:

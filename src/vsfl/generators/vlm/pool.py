@@ -70,7 +70,7 @@ RECORD_FIELDS = {
 def default_log_path(pool_path: str | Path) -> Path:
     """``x/NAME.jsonl`` -> ``x/NAME.log.jsonl`` (any other name gets ``.log.jsonl`` appended)."""
     pool_path = Path(pool_path)
-    stem = pool_path.name[: -len(".jsonl")] if pool_path.name.endswith(".jsonl") else pool_path.name
+    stem = pool_path.name.removesuffix(".jsonl")
     return pool_path.with_name(stem + ".log.jsonl")
 
 
@@ -246,8 +246,11 @@ class PoolWriter:
                 raise ValueError("an accepted record needs its level_hash")
             if digest in self.accepted_hashes:
                 first = self.accepted_hashes[digest]
-                record.update(status="rejected", reason="duplicate",
-                              detail=f"same scene as attempt {first}" if first is not None else "same scene as an earlier level")
+                record.update(
+                    status="rejected",
+                    reason="duplicate",
+                    detail=f"same scene as attempt {first}" if first is not None else "same scene as an earlier level",
+                )
         self._append(self._log, record)
         if record.get("status") == "accepted":
             self._append(self._pool, record)

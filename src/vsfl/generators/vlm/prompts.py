@@ -136,7 +136,8 @@ def level_prompt_json(level: Level) -> str:
         )
     compact = {"separators": (",", ":")}
     block_lines = ",\n".join(
-        "    " + json.dumps([[[_compact_number(v) for v in a], [_compact_number(v) for v in b]], level.eli[i]], **compact)
+        "    "
+        + json.dumps([[[_compact_number(v) for v in a], [_compact_number(v) for v in b]], level.eli[i]], **compact)
         for i, (a, b) in enumerate(level.blocks)
     )
     ball = json.dumps([[_compact_number(v) for v in ball] for ball in level.balls], **compact)

@@ -120,8 +120,13 @@ def vlm_record(
     if parsed.level is not None:
         digest = parsed.level.stable_hash()
         if digest == example_hash:
-            record.update(status="rejected", reason="copy_of_example", detail="the reply repeats the example",
-                          level=None, level_hash=digest)
+            record.update(
+                status="rejected",
+                reason="copy_of_example",
+                detail="the reply repeats the example",
+                level=None,
+                level_hash=digest,
+            )
         else:
             record.update(status="accepted", reason=None, detail=None, level=parsed.level.to_dict(), level_hash=digest)
     else:
@@ -259,7 +264,9 @@ def generate_sampled_pool(
         try:
             from vsfl.generators import sample_levels as sampler
         except ImportError as exc:
-            raise UserError(f"the {generator} generator is unavailable: vsfl.generators.sample_levels ({exc})") from None
+            raise UserError(
+                f"the {generator} generator is unavailable: vsfl.generators.sample_levels ({exc})"
+            ) from None
     common = {"generator": generator, "variant": None, "model": None}
     _check_same_run(writer, common)
     start = writer.next_attempt

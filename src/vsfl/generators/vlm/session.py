@@ -117,7 +117,9 @@ def open_model(spec: ModelSpec, *, seed: int = 0) -> Iterator[ModelSession]:
     if spec.model:
         raise UserError("--model needs --base-url; without it vsfl runs its embedded model")
     if spec.structured == "none":
-        raise UserError("the embedded model is a base model: it needs schema-constrained replies (not --structured none)")
+        raise UserError(
+            "the embedded model is a base model: it needs schema-constrained replies (not --structured none)"
+        )
     require_embedded()
     if spec.embedded_servers < 1:
         raise UserError(f"the number of embedded servers must be >= 1, got {spec.embedded_servers}")
