@@ -66,7 +66,8 @@ def random_action(key: jax.Array, decision: jnp.ndarray | int) -> jnp.ndarray:
 
 @dataclasses.dataclass(frozen=True)
 class QueueSettings:
-    """Static settings of the queue (hashable: one compilation per distinct value).
+    """Settings of the queue. rollouts and seed are traced; the others fix the compiled program
+    (one compilation per distinct value).
 
     rollouts: episodes per level (fixes the job numbering); seed: the action seed;
     lanes_per_device: episodes in flight per device; iterations_per_call: iterations per
@@ -98,13 +99,15 @@ class DeviceQueue:
     """What one device carries between calls.
 
     levels: the level table (batched LevelArrays, L); level_ids: (L,) int32 the index each
-    level's actions are keyed by; jobs: (J,) int32 global job ids of this
+    level's actions are keyed by; rollouts, seed: () int32; jobs: (J,) int32 global job ids of this
     device's list (-1 padding); n_jobs: () int32 real entries; next_slot: () int32 next list
     position to hand out; lanes: batched `Lane`; outcome, decisions: (J,) int8 per list
     position: the `OUTCOMES` code and the decisions played before the episode was decided."""
 
     levels: LevelArrays
     level_ids: jnp.ndarray
+    rollouts: jnp.ndarray
+    seed: jnp.ndarray
     jobs: jnp.ndarray
     n_jobs: jnp.ndarray
     next_slot: jnp.ndarray
@@ -208,14 +211,14 @@ def _play_decision(lane: Lane, settings: QueueSettings, params: E.EnvParams):
     return lane.replace(env=env, probe=probe), decided, code
 
 
-def _fresh_lane(queue: DeviceQueue, slot: jnp.ndarray, rollouts: int, seed: int) -> Lane:
+def _fresh_lane(queue: DeviceQueue, slot: jnp.ndarray) -> Lane:
     """The lane that starts the job at list position `slot` (-1: an idle lane on level 0)."""
     job = jnp.where(slot >= 0, queue.jobs[jnp.maximum(slot, 0)], -1)
     idle = job < 0
-    level_index = jnp.where(idle, 0, job // rollouts)
+    level_index = jnp.where(idle, 0, job // queue.rollouts)
     level = jax.tree.map(lambda x: x[level_index], queue.levels)
     env = _reset(level)
-    key = job_key(seed, queue.level_ids[level_index], jnp.where(idle, 0, job % rollouts))
+    key = job_key(queue.seed, queue.level_ids[level_index], jnp.where(idle, 0, job % queue.rollouts))
     return Lane(slot=jnp.where(idle, -1, slot), key=key, env=env, probe=early_stop.probe_of(env.physics))
 
 
@@ -231,7 +234,7 @@ def _iteration(queue: DeviceQueue, settings: QueueSettings, params: E.EnvParams)
     wants = decided | (lanes.slot < 0)
     slot = queue.next_slot + jnp.cumsum(wants.astype(jnp.int32)) - 1
     takes = wants & (slot < queue.n_jobs)
-    fresh = jax.vmap(lambda s: _fresh_lane(queue, s, settings.rollouts, settings.seed))(jnp.where(takes, slot, -1))
+    fresh = jax.vmap(lambda s: _fresh_lane(queue, s))(jnp.where(takes, slot, -1))
     lanes = jax.tree.map(
         lambda f, old: jnp.where(wants.reshape(wants.shape + (1,) * (f.ndim - 1)), f, old), fresh, lanes
     )
@@ -240,12 +243,20 @@ def _iteration(queue: DeviceQueue, settings: QueueSettings, params: E.EnvParams)
 
 
 def _initial_queue(
-    levels: LevelArrays, level_ids: jnp.ndarray, jobs: jnp.ndarray, n_jobs: jnp.ndarray, settings: QueueSettings
+    levels: LevelArrays,
+    level_ids: jnp.ndarray,
+    rollouts: jnp.ndarray,
+    seed: jnp.ndarray,
+    jobs: jnp.ndarray,
+    n_jobs: jnp.ndarray,
+    settings: QueueSettings,
 ) -> DeviceQueue:
     size = jobs.shape[0]
     queue = DeviceQueue(
         levels=levels,
         level_ids=level_ids,
+        rollouts=rollouts,
+        seed=seed,
         jobs=jobs,
         n_jobs=n_jobs,
         next_slot=jnp.minimum(jnp.int32(settings.lanes_per_device), n_jobs),
@@ -254,9 +265,7 @@ def _initial_queue(
         decisions=jnp.zeros(size, jnp.int8),
     )
     slots = jnp.arange(settings.lanes_per_device, dtype=jnp.int32)
-    lanes = jax.vmap(lambda s: _fresh_lane(queue, jnp.where(s < n_jobs, s, -1), settings.rollouts, settings.seed))(
-        slots
-    )
+    lanes = jax.vmap(lambda s: _fresh_lane(queue, jnp.where(s < n_jobs, s, -1)))(slots)
     return queue.replace(lanes=lanes)
 
 
@@ -329,7 +338,7 @@ def play_random_policy(
     counts = np.array([len(x) for x in lists], np.int32)
     for d, ids in enumerate(lists):
         table[d, : len(ids)] = ids
-    padded = bucket(n_levels, minimum=16)
+    padded = bucket(n_levels, minimum=64)
     level_table = pad_levels(levels, padded)
     ids = np.arange(n_levels) if level_ids is None else np.asarray(level_ids)
     if ids.shape != (n_levels,):
@@ -337,12 +346,13 @@ def play_random_policy(
     ids = np.concatenate([ids, np.zeros(padded - n_levels, ids.dtype)]).astype(np.int32)
 
     start = time.perf_counter()
-    init, chunk = _compiled(settings, params, n_dev)
+    init, chunk = _compiled(dataclasses.replace(settings, rollouts=0, seed=0), params, n_dev)
+    traced = (np.int32(settings.rollouts), np.int32(settings.seed))
     if n_dev == 1:
-        queue = init(level_table, jnp.asarray(ids), jnp.asarray(table[0]), jnp.asarray(counts[0]))
+        queue = init(level_table, ids, *traced, table[0], counts[0])
     else:
-        replicated = jax.tree.map(lambda x: np.broadcast_to(x, (n_dev,) + x.shape), (level_table, ids))
-        queue = init(*replicated, jnp.asarray(table), jnp.asarray(counts))
+        replicated = jax.tree.map(lambda x: np.broadcast_to(x, (n_dev,) + np.shape(x)), (level_table, ids, *traced))
+        queue = init(*replicated, table, counts)
     reported = 0
     while reported < wanted.size:
         queue, decided = chunk(queue)

@@ -15,7 +15,7 @@ import numpy as np
 
 from vsfl.game import env as E
 from vsfl.game.level_arrays import LevelArrays
-from vsfl.grounding.random_policy import job_key, random_action
+from vsfl.grounding.random_policy import bucket, job_key, random_action
 
 
 @functools.cache
@@ -46,9 +46,11 @@ def full_length_solved(
     params = E.EnvParams() if params is None else params
     n_levels = int(levels.ball.shape[0])
     ids = np.arange(n_levels) if level_ids is None else np.asarray(level_ids)
-    level_of = np.repeat(np.arange(n_levels), rollouts)
-    keys = jax.vmap(job_key, in_axes=(None, 0, 0))(
-        seed, jnp.asarray(ids[level_of]), jnp.tile(jnp.arange(rollouts), n_levels)
-    )
+    episodes = n_levels * rollouts
+    padded = bucket(episodes)  # a few compiled shapes for many calls
+    level_of = np.concatenate([np.repeat(np.arange(n_levels), rollouts), np.zeros(padded - episodes, int)])
+    rollout_of = np.concatenate([np.tile(np.arange(rollouts), n_levels), np.zeros(padded - episodes, int)])
+    keys = jax.vmap(job_key, in_axes=(None, 0, 0))(seed, jnp.asarray(ids[level_of]), jnp.asarray(rollout_of))
     batch = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[level_of]), levels)
-    return np.asarray(_episodes(params)(batch, keys)).reshape(n_levels, rollouts)
+    solved = np.asarray(_episodes(params)(batch, keys))[:episodes]
+    return solved.reshape(n_levels, rollouts)
