@@ -1,0 +1,130 @@
+"""Training-speed measurements of vsfl's PPO, per phase (`vsfl bench train`,
+benchmarks/train_speed.py). Timings are medians over repeats after a warm-up (compile) call.
+
+- rollout: `play` at Table C.1 size (64 envs x 256 steps) on the template: simulate + act,
+  values and log-probs included;
+- update: the 30 epochs x 4 minibatches of one iteration on a real rollout's batch, with the KL
+  stop off so every epoch runs (the phase's arithmetic is then fixed: `update_flops`);
+- overall: whole training iterations (rollout, GAE, scores, update with the KL stop as
+  configured), agent-steps per second;
+- the dense float32 matmul rate of this machine in the same process (jitted 4096x256 @
+  256x256), the yardstick for the update's achieved GFLOP/s.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+from vsfl.ppo.config import PPOConfig
+from vsfl.ppo.gae import gae
+from vsfl.ppo.networks import dense_layer_shapes, make_networks
+from vsfl.ppo.rollout import make_play
+from vsfl.ppo.runner import init_runner
+from vsfl.ppo.scoring import make_rollout_and_score
+from vsfl.ppo.train import template_level_source
+from vsfl.ppo.update import Batch, make_update
+
+
+def timed(fn: Callable[[], object], repeats: int) -> list[float]:
+    """Wall seconds of `repeats` calls of fn (each blocked until its outputs are ready)."""
+    times = []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        jax.block_until_ready(fn())
+        times.append(time.perf_counter() - started)
+    return times
+
+
+def matmul_gflops(repeats: int = 50, m: int = 4096, k: int = 256, n: int = 256) -> float:
+    """Median GFLOP/s of a jitted float32 [m, k] @ [k, n] matmul."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (m, k), jnp.float32)
+    b = jax.random.normal(jax.random.PRNGKey(1), (k, n), jnp.float32)
+    product = jax.jit(lambda x, y: x @ y)
+    jax.block_until_ready(product(a, b))
+    batches = [statistics.median(timed(lambda: product(a, b), 10)) for _ in range(max(1, repeats // 10))]
+    return 2.0 * m * k * n / min(batches) / 1e9
+
+
+def tower_forward_flops(config: PPOConfig, outputs: int) -> float:
+    """Forward FLOPs of one tower per sample (2 per multiply-add of every dense layer)."""
+    shapes = dense_layer_shapes(config)
+    rows, fan_in, _ = shapes[-1]
+    shapes[-1] = (rows, fan_in, outputs)
+    return float(sum(2 * r * i * o for r, i, o in shapes))
+
+
+def tower_train_flops(config: PPOConfig, outputs: int) -> float:
+    """Forward + backward FLOPs of one tower per sample: the forward, the weight gradients of
+    every layer (same count) and the input gradients of every layer but the two encoders' first
+    (their input is the observation, which needs no gradient)."""
+    shapes = dense_layer_shapes(config)
+    rows, fan_in, _ = shapes[-1]
+    shapes[-1] = (rows, fan_in, outputs)
+    forward = sum(2 * r * i * o for r, i, o in shapes)
+    no_input_grad = {0, 2}  # object_1 and action_1
+    input_grads = sum(2 * r * i * o for j, (r, i, o) in enumerate(shapes) if j not in no_input_grad)
+    return float(2 * forward + input_grads)
+
+
+def update_flops(config: PPOConfig) -> float:
+    """Matmul FLOPs of one iteration's update with every epoch run: actor (7 outputs) and critic
+    (1 output), forward + backward, over update_epochs x batch_size samples."""
+    from vsfl.constants import NUM_ACTIONS
+
+    per_sample = tower_train_flops(config, NUM_ACTIONS) + tower_train_flops(config, 1)
+    return per_sample * config.batch_size * config.update_epochs
+
+
+def measure_ours(config: PPOConfig | None = None, repeats: int = 3, log: Callable[[str], None] = print) -> dict:
+    """Per-phase speed of vsfl's PPO at `config` (default Table C.1) on the template."""
+    config = config or PPOConfig()
+    networks = make_networks(config)
+    env_params = config.env_params()
+    runner = init_runner(config, networks, jax.random.PRNGKey(0))
+    source = template_level_source()
+    levels = jax.vmap(source)(jax.random.split(jax.random.PRNGKey(1), config.num_envs))
+
+    play = jax.jit(make_play(env_params, networks, config.num_steps))
+    log("ours: compiling the rollout")
+    traj, last_value = jax.block_until_ready(play(runner.params, jax.random.PRNGKey(2), levels))
+    keys = iter(jax.random.split(jax.random.PRNGKey(3), 1000))
+    rollout_s = statistics.median(timed(lambda: play(runner.params, next(keys), levels), repeats))
+
+    advantages, returns = gae(traj.rewards, traj.values, traj.terminated, traj.truncated, traj.truncation_values,
+                              last_value, config.gamma, config.gae_lambda)
+    flat = lambda x: x.reshape((config.batch_size,) + x.shape[2:])  # noqa: E731
+    batch = Batch(obs=flat(traj.obs), actions=flat(traj.actions), log_probs=flat(traj.log_probs),
+                  advantages=flat(advantages), returns=flat(returns), values=flat(traj.values))
+    all_epochs = config.replace(target_kl=None)
+    update = jax.jit(make_update(all_epochs, networks))
+    log("ours: compiling the update")
+    jax.block_until_ready(update(runner, jax.random.PRNGKey(4), batch))
+    update_s = statistics.median(timed(lambda: update(runner, next(keys), batch), repeats))
+
+    rollout_and_score = make_rollout_and_score(config, env_params, networks)
+    iteration = jax.jit(lambda r, k: rollout_and_score(r, k, levels, True)[::2])
+    log("ours: compiling a training iteration")
+    state, metrics = jax.block_until_ready(iteration(runner, jax.random.PRNGKey(5)))
+    iteration_times, epochs_run = [], []
+    for _ in range(repeats):
+        started = time.perf_counter()
+        state, metrics = jax.block_until_ready(iteration(state, next(keys)))
+        iteration_times.append(time.perf_counter() - started)
+        epochs_run.append(float(metrics["losses/epochs_run"]))
+    iteration_s = statistics.median(iteration_times)
+    flops = update_flops(config)
+    return {
+        "rollout_s": rollout_s,
+        "rollout_steps_per_s": config.batch_size / rollout_s,
+        "update_s": update_s,
+        "update_flops": flops,
+        "update_gflops_per_s": flops / update_s / 1e9,
+        "iteration_s": iteration_s,
+        "steps_per_s": config.batch_size / iteration_s,
+        "epochs_run_in_iterations": epochs_run,
+    }

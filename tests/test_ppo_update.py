@@ -1,0 +1,52 @@
+"""The update: all epochs run without a KL target; the remaining epochs are skipped once an
+epoch's approximate KL exceeds it; Adam's count and the gradient-step counter agree."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vsfl.ppo.config import PPOConfig
+from vsfl.ppo.networks import make_networks
+from vsfl.ppo.runner import init_runner
+from vsfl.ppo.update import UPDATE_METRIC_KEYS, Batch, make_update
+
+BASE = PPOConfig(num_envs=8, num_steps=16, num_minibatches=2, update_epochs=6, total_timesteps=8 * 16 * 10)
+
+
+def batch(seed=0, size=128):
+    rng = np.random.default_rng(seed)
+    obs = rng.uniform(0, 1, size=(size, 122)).astype(np.float32)
+    obs[:, 40:108] = 0.0
+    return Batch(obs=jnp.asarray(obs), actions=jnp.asarray(rng.integers(0, 7, size), jnp.int32),
+                 log_probs=jnp.full((size,), np.log(1 / 7), jnp.float32),
+                 advantages=jnp.asarray(rng.normal(size=size), jnp.float32),
+                 returns=jnp.asarray(rng.normal(size=size), jnp.float32), values=jnp.zeros((size,), jnp.float32))
+
+
+def run(config):
+    networks = make_networks(config)
+    runner = init_runner(config, networks, jax.random.PRNGKey(0))
+    runner = runner.replace(train_iterations=jnp.int32(3))
+    return jax.jit(make_update(config, networks))(runner, jax.random.PRNGKey(1), batch())
+
+
+def adam_count(runner):
+    return int(runner.opt_state[1].count)
+
+
+def test_all_epochs_run_when_the_kl_stays_under_the_target():
+    runner, metrics = run(BASE.replace(target_kl=10.0, learning_rate=1e-5))
+    assert set(metrics) == set(UPDATE_METRIC_KEYS)
+    assert float(metrics["losses/epochs_run"]) == 6
+    assert int(runner.gradient_steps) == 12 == adam_count(runner)
+    # iteration 3 of 10, 12 slots per iteration: the schedule is at slot 36 of 120
+    assert float(metrics["charts/learning_rate"]) == pytest.approx(1e-5 * (1 - 36 / 120), rel=1e-5)
+
+
+def test_kl_stop_skips_the_remaining_epochs():
+    runner, metrics = run(BASE.replace(target_kl=1e-9, learning_rate=1e-2))
+    # Epoch 1's second minibatch sees the policy moved by the first: KL > 1e-9, stop after epoch 1.
+    assert float(metrics["losses/epochs_run"]) == 1
+    assert int(runner.gradient_steps) == 2 == adam_count(runner)
+    assert float(metrics["losses/approx_kl"]) > 1e-9
