@@ -244,7 +244,7 @@ class SemanticGroundedness:
 def cosine_to(embeddings: np.ndarray, reference: np.ndarray) -> np.ndarray:
     """(n,) cosine similarity of each row of `embeddings` (n, d) to `reference` (d,)."""
     norms = np.linalg.norm(embeddings, axis=1) * np.linalg.norm(reference)
-    return (embeddings @ reference) / np.where(norms > 0, norms, 1.0)
+    return np.clip((embeddings @ reference) / np.where(norms > 0, norms, 1.0), -1.0, 1.0)
 
 
 def semantic_groundedness(embeddings: np.ndarray, example_embedding: np.ndarray, embedder) -> SemanticGroundedness:

@@ -78,8 +78,9 @@ class SampleComplexity:
         return np.where(self.grounded, self.successes / self.rollouts, np.nan)
 
     def histogram(self) -> dict[str, list]:
-        """Figure 5.1 (left): counts of levels at exactly 0%, in (0, 10%], ..., (90%, 100%), and
-        at exactly 100% (the last 10% bin excludes 100%)."""
+        """Figure 5.1 (left): counts of levels at exactly 0%, then in each bin [a, b) of 10%
+        (the first excludes 0 itself, the last 100%), then at exactly 100%. Labels "0%",
+        "0-10%", ..., "90-100%", "100%"."""
         rates = self.success_rates[self.grounded]
         inner = rates[(rates > 0) & (rates < 1)]
         counts, _ = np.histogram(inner, bins=HISTOGRAM_EDGES)
