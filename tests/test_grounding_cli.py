@@ -21,7 +21,9 @@ VSFL = [sys.executable, "-m", "vsfl.cli"]
 
 def run(*args: str | Path, timeout: int = 600) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONWARNINGS="ignore", COLUMNS="200")
-    return subprocess.run([*VSFL, *map(str, args)], capture_output=True, text=True, env=env, timeout=timeout)
+    return subprocess.run(
+        [*VSFL, *map(str, args)], check=False, capture_output=True, text=True, env=env, timeout=timeout
+    )
 
 
 def assert_one_line_error(result: subprocess.CompletedProcess, *fragments: str) -> None:
