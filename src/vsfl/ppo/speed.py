@@ -128,3 +128,73 @@ def measure_ours(config: PPOConfig | None = None, repeats: int = 3, log: Callabl
         "steps_per_s": config.batch_size / iteration_s,
         "epochs_run_in_iterations": epochs_run,
     }
+
+
+TARGETS = {"rollout_ratio": 20.0, "update_fraction_of_matmul": 0.70, "overall_ratio": 1.5}
+"""The issue's per-phase targets: rollout >= 20x the baseline's rate, update at >= 70% of the
+dense matmul rate, overall >= 1.5x the baseline."""
+
+
+def machine_load() -> tuple[float, float, float]:
+    import os
+
+    return os.getloadavg()
+
+
+def run_bench_train(config: PPOConfig | None = None, repeats: int = 3, baseline_iterations: int = 3,
+                    baseline_processes: int = 0, skip_baseline: bool = False,
+                    log: Callable[[str], None] = print) -> dict:
+    """Ours, the baseline and the matmul yardstick, measured in this one process. Returns a dict
+    of the figures (see `format_report`)."""
+    config = config or PPOConfig()
+    load_before = machine_load()
+    results: dict = {"config": config.to_dict(), "load_before": load_before}
+    results["matmul_gflops_per_s"] = matmul_gflops()
+    log(f"dense float32 matmul (4096x256 @ 256x256): {results['matmul_gflops_per_s']:.0f} GFLOP/s")
+    results["ours"] = measure_ours(config, repeats=repeats, log=log)
+    if not skip_baseline:
+        results["baseline"] = measure_baseline_lazily(config, baseline_iterations, baseline_processes, log)
+    results["matmul_gflops_per_s_after"] = matmul_gflops()
+    results["load_after"] = machine_load()
+    return results
+
+
+def measure_baseline_lazily(config, iterations, processes, log):
+    from vsfl.ppo.baseline import measure_baseline
+
+    return measure_baseline(config, iterations=iterations, processes=processes, log=log)
+
+
+def format_report(results: dict) -> list[str]:
+    """Markdown table lines of a `run_bench_train` result."""
+    ours, base = results["ours"], results.get("baseline")
+    matmul = max(results["matmul_gflops_per_s"], results.get("matmul_gflops_per_s_after", 0.0))
+    fraction = ours["update_gflops_per_s"] / matmul
+    lines = ["| phase | vsfl (JAX) | baseline (SB3 + iphyre) | ratio | target |", "|---|---|---|---|---|"]
+
+    def ratio(a, b):
+        return f"{a / b:.2f}x" if b else "-"
+
+    if base:
+        lines.append(f"| rollout (simulate + act), steps/s | {ours['rollout_steps_per_s']:,.0f} | "
+                     f"{base['rollout_steps_per_s']:,.0f} | {ratio(ours['rollout_steps_per_s'], base['rollout_steps_per_s'])}"
+                     f" | >= {TARGETS['rollout_ratio']:.0f}x |")
+        lines.append(f"| update per 16,384-step iteration (30 epochs), s | {ours['update_s']:.2f} | {base['update_s']:.2f}"
+                     f" | {ratio(base['update_s'], ours['update_s'])} faster | |")
+    else:
+        lines.append(f"| rollout (simulate + act), steps/s | {ours['rollout_steps_per_s']:,.0f} | - | - | |")
+        lines.append(f"| update per iteration (30 epochs), s | {ours['update_s']:.2f} | - | - | |")
+    lines.append(f"| update FLOPs (fwd+bwd, both nets, 30 x 16,384 samples) | {ours['update_flops'] / 1e9:,.0f} GFLOP"
+                 " | | | |")
+    lines.append(f"| update achieved GFLOP/s vs dense matmul {matmul:.0f} GFLOP/s | {ours['update_gflops_per_s']:.0f}"
+                 f" ({fraction:.0%}) | | | >= {TARGETS['update_fraction_of_matmul']:.0%} |")
+    if base:
+        lines.append(f"| overall training, steps/s | {ours['steps_per_s']:,.0f} | {base['steps_per_s']:,.0f} | "
+                     f"{ratio(ours['steps_per_s'], base['steps_per_s'])} | >= {TARGETS['overall_ratio']}x |")
+    else:
+        lines.append(f"| overall training, steps/s | {ours['steps_per_s']:,.0f} | - | - | |")
+    lines.append("")
+    lines.append(f"Epochs run by the KL stop in the timed vsfl iterations: {ours['epochs_run_in_iterations']}. "
+                 f"Load average (1, 5, 15 min) before: {tuple(round(x, 2) for x in results['load_before'])}, after: "
+                 f"{tuple(round(x, 2) for x in results['load_after'])}.")
+    return lines
