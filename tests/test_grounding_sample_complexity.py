@@ -145,3 +145,15 @@ def test_checkpoint_of_another_run_is_refused(tmp_path):
     checkpoint.write_bytes(b"not an npz")
     with pytest.raises(UserError, match="unreadable checkpoint"):
         SC.random_policy_success([template()], rollouts=8, lanes_per_device=LANES, checkpoint=checkpoint)
+
+
+def test_stack_levels_equals_stacking_from_level():
+    import jax
+
+    from vsfl.generators import suite_levels
+
+    levels = [template(), *sample_levels("random", 0, 20), *suite_levels("handmade")]
+    expected, got = stack(levels), SC.stack_levels(levels)
+    for a, b in zip(jax.tree.leaves(expected), jax.tree.leaves(got), strict=True):
+        assert np.asarray(a).dtype == b.dtype
+        np.testing.assert_array_equal(np.asarray(a), b)

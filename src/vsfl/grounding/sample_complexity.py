@@ -27,8 +27,8 @@ import jax
 import numpy as np
 
 from vsfl.errors import UserError
-from vsfl.game.level import Level
-from vsfl.game.level_arrays import UnsupportedLevel, from_level, stack
+from vsfl.game.level import Level, fast_backend_refusal
+from vsfl.game.level_arrays import MAX_BLOCKS, LevelArrays
 from vsfl.grounding.random_policy import (
     OUTCOMES,
     PENDING,
@@ -116,6 +116,29 @@ class SampleComplexity:
         }
 
 
+def stack_levels(levels: Sequence[Level]) -> LevelArrays:
+    """A batch of padded levels (host numpy), as `vsfl.game.level_arrays.stack` of `from_level`
+    gives, built in one pass; every level must be valid and one the fast backend runs."""
+    n = len(levels)
+    block_a = np.zeros((n, MAX_BLOCKS, 2), np.float32)
+    block_b = np.zeros((n, MAX_BLOCKS, 2), np.float32)
+    eliminable = np.zeros((n, MAX_BLOCKS), bool)
+    ball = np.zeros((n, 3), np.float32)
+    num_blocks = np.zeros(n, np.int32)
+    for i, level in enumerate(levels):
+        k = level.num_blocks
+        if k:
+            ends = np.asarray(level.blocks, np.float32)
+            block_a[i, :k], block_b[i, :k] = ends[:, 0], ends[:, 1]
+        eliminable[i, :k] = np.asarray(level.eli[:k], bool)
+        ball[i] = level.balls[0]
+        num_blocks[i] = k
+    exists = np.arange(MAX_BLOCKS)[None, :] < num_blocks[:, None]
+    return LevelArrays(
+        block_a=block_a, block_b=block_b, block_exists=exists, eliminable=eliminable, ball=ball, num_blocks=num_blocks
+    )
+
+
 def _run_digest(levels: Sequence[Level], rollouts: int, seed: int) -> str:
     text = f"{rollouts}|{seed}|" + ",".join(level.stable_hash() for level in levels)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -185,38 +208,40 @@ def random_policy_success(
     """The random policy's successes on every level of `levels` (see the module docstring).
 
     progress(n) receives the number of episodes finished (skipped levels count as finished).
-    Raises `UserError` for rollouts < 1 or a checkpoint of another run.
+    Raises `UserError` for rollouts < 1 or a checkpoint of another run, `InvalidLevel` for an
+    invalid level.
     """
     if rollouts < 1:
         raise UserError(f"rollouts must be >= 1, got {rollouts}")
     start = time.perf_counter()
     levels = list(levels)
-    arrays, jax_index, skipped = [], [], {}
+    jax_index, skipped = [], {}
     for i, level in enumerate(levels):
-        try:
-            arrays.append(from_level(level))
+        level.check()
+        reason = fast_backend_refusal(level)
+        if reason is None:
             jax_index.append(i)
-        except UnsupportedLevel as exc:
-            skipped[i] = str(exc)
+        else:
+            skipped[i] = reason
     successes = np.full(len(levels), -1, np.int64)
     backend: list[str | None] = [None] * len(levels)
     outcomes = {name: 0 for code, name in OUTCOMES.items() if code != PENDING}
     mean_decisions = float("nan")
     compile_seconds = 0.0
 
-    if arrays:
+    if jax_index:
         path = Path(checkpoint) if checkpoint is not None else None
         jax_levels = [levels[i] for i in jax_index]
         digest = _run_digest(jax_levels, rollouts, seed)
-        shape = (len(arrays), rollouts)
+        shape = (len(jax_index), rollouts)
         outcome, decisions, done = _load_checkpoint(path, digest, shape)
         if progress is not None and done:
             progress(done * rollouts)
         settings = QueueSettings(rollouts=rollouts, seed=seed, lanes_per_device=lanes_per_device)
         per_block = max(1, BLOCK_EPISODES // rollouts)
-        table = stack(arrays)
-        while done < len(arrays):
-            stop = min(done + per_block, len(arrays))
+        table = stack_levels([levels[i] for i in jax_index])
+        while done < len(jax_index):
+            stop = min(done + per_block, len(jax_index))
             # Job ids run over the JAX levels; actions are keyed by the level's place in the pool.
             jobs = np.arange(done * rollouts, stop * rollouts)
             result = play_random_policy(table, settings, jobs=jobs, level_ids=np.asarray(jax_index), progress=progress)
