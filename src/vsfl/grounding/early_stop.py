@@ -1,21 +1,25 @@
-"""When a random-policy episode is decided before its time limit, and which decisions of a
-resting ball can be skipped.
+"""When a random-policy episode is decided before its time limit.
 
 The scene is one ball against static blocks; the policy's clicks can only remove blocks. An
 episode is *decided* once its outcome can no longer change:
 
-* **solved** -- the ball centre is below y = 600 (the env terminates), or the ball is *clear
-  of all blocks* and *falls out in time*: it is below every present block while moving down
-  (or beyond every block to the left or right while moving away), so no block can touch it
-  again, and the free-flight formula puts its centre below y = 600 (+ 1 px) at least
-  `FALL_MARGIN_FRAMES` frames before the time limit.
+* **solved** -- the ball centre is below y = 600 (the env terminates); or **falling out**: the
+  ball is *clear of all blocks* (`clear_of_blocks`: below every present block while moving
+  down, or beyond every block to the left or right while moving away, so no block can touch it
+  again) and the free-flight formula puts its centre below y = 600 (+ 1 px) at least
+  `FALL_MARGIN_FRAMES` frames before the time limit (`falls_out_in_time`).
+* **falling too late** -- clear of all blocks, but still above y = 600 (- 1 px)
+  `FALL_MARGIN_FRAMES` frames after the limit (`falls_out_too_late`): a failure.
+* **settled** -- the ball is *at rest* and *no eliminable block is in reach* (`settled`):
+  every remaining frame repeats the same state, and the episode will fail.
+* **coasting** -- the ball rolls without slipping on the flat top of one fixed horizontal
+  block and cannot reach anything else, nor the block's ends, before the time limit
+  (`coasts_to_the_limit`): a failure.
 * **time limit** -- 15 s of frames have run (the env truncates): a failure.
-* **settled** -- the ball is *at rest* and *no eliminable block is in reach*: every
-  remaining frame then repeats the same state, and the episode will fail.
 
 *At rest* (`RestProbe`, checked at decision ends, 24 frames apart): the ball's position,
 velocity, angular velocity and bias velocity, and the set of present blocks, are bit-for-bit
-equal at the ends of `REST_DECISIONS` + 1 consecutive decisions (1.2 s). Bit equality rather
+equal at the ends of `REST_DECISIONS` + 1 consecutive decisions (0.8 s). Bit equality rather
 than a tolerance: a ball slowly leaving an unstable balance changes its velocity bits every
 frame, so it is not at rest however slowly it moves. The one thing that drifts in a resting
 contact is the friction impulse cached for warm starting, at the 1e-12 level, below what moves
@@ -26,8 +30,9 @@ radius + block radius) plus `CONTACT_MARGIN_PX` of the ball centre. A block out 
 resting ball takes no part in any solver step, so removing it leaves the ball resting; a block
 in reach could be clicked away and release the ball.
 
-These rules are checked, not proved: `tests/test_grounding_rollouts.py` compares the outcome
-counts of early-stopped episodes with full 15 s rollouts of the same action sequences.
+These rules are checked, not proved: `tests/test_grounding_rollouts.py` compares the outcomes
+of early-stopped episodes with full 15 s rollouts of the same action sequences (and
+docs/grounding.md reports a larger check).
 
 All functions act on one lane (no batch axis).
 """

@@ -12,10 +12,10 @@ last one 12 frames. `_decide` is that step without the observation and reward (t
 it against `env.step`). An episode stops as soon as it is decided (`early_stop`).
 
 Work queue: each device runs a fixed batch of lanes, each lane plays episodes back to back.
-Every iteration advances every lane by one decision; lanes
-whose episode was decided write its outcome into the per-job output array and take the next
-jobs of their device's list at once (list positions allocated with a cumulative sum over the
-finished lanes), so no lane idles while work remains. Jobs are dealt to devices round-robin
+Every iteration advances every lane by one decision; lanes whose episode was decided write its
+outcome into the per-job output array and take the next jobs of their device's list at once
+(list positions allocated with a cumulative sum over the finished lanes), so no lane idles
+while work remains. Jobs are dealt to devices round-robin
 (list position ``p`` to device ``p % devices``), which spreads each level's rollouts over all
 devices. The host runs one jitted chunk of `QueueSettings.iterations_per_call` iterations at a
 time on all devices (`jax.pmap`) and reports progress between chunks.
