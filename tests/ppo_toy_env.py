@@ -11,7 +11,6 @@ Observations follow the real env's layout (122 floats, removed blocks zero rows)
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from flax import struct
 

@@ -1,7 +1,7 @@
 """GAE: the lax.scan equals a plain Python loop, and truncation bootstraps (not terminates)."""
 
-import numpy as np
 import jax.numpy as jnp
+import numpy as np
 import pytest
 
 from vsfl.ppo.gae import gae

@@ -10,7 +10,7 @@ import pytest
 from ppo_toy_env import ToyEnv, ToyParams, reset_to_level, step
 
 from vsfl.game.level import Level
-from vsfl.game.level_arrays import from_level, stack
+from vsfl.game.level_arrays import stack
 from vsfl.ppo.config import PPOConfig
 from vsfl.ppo.networks import make_networks
 from vsfl.ppo.rollout import make_play
@@ -51,11 +51,11 @@ def test_truncated_steps_keep_the_value_of_their_final_observation():
     toy_reset = jax.jit(reset_to_level, static_argnums=2)
     value = jax.jit(lambda obs: NETWORKS.value(PARAMS, obs[None])[0])
     for b in range(4):
-        level = jax.tree.map(lambda x: x[b], levels)
+        level = jax.tree.map(lambda x, b=b: x[b], levels)
         obs, state = toy_reset(None, level, TOY)
         for t in range(80):
             np.testing.assert_allclose(np.asarray(traj.obs[t, b]), np.asarray(obs), atol=0)
-            obs, state, reward, terminated, truncated, _ = toy_step(None, state, jnp.int32(actions[t, b]), TOY)
+            obs, state, _, terminated, truncated, _ = toy_step(None, state, jnp.int32(actions[t, b]), TOY)
             assert bool(truncated) == trunc[t, b]
             if truncated:
                 np.testing.assert_allclose(float(traj.truncation_values[t, b]),

@@ -47,7 +47,7 @@ def _require():
 def make_env_class():
     """The on-the-fly gym env class (defined lazily: gymnasium and iphyre are imported here)."""
     import gymnasium as gym
-    import iphyre.games as games
+    from iphyre import games
     from iphyre.simulator import IPHYRE
 
     from vsfl.game.builtin import template

@@ -78,8 +78,14 @@ def _truncate_metrics(path: Path, last_iteration: int) -> None:
 
 
 def _progress(enabled: bool):
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                               TimeRemainingColumn)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     return Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("steps"),
                     TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),
@@ -110,12 +116,14 @@ def run_training(trainer: Trainer, run_dir: str | Path, seeds: Sequence[int] = (
             changed = sorted(k for k, v in config.to_dict().items() if stored.to_dict().get(k) != v)
             raise UserError(f"cannot resume {run_dir}: its config differs in {', '.join(changed)}")
         if stored_info.get("seeds") != seeds:
-            raise UserError(f"cannot resume {run_dir}: it was run with seeds {stored_info.get('seeds')}, not {seeds}")
+            raise UserError(f"cannot resume {run_dir}: it was run with seeds {stored_info.get('seeds')}, "
+                            f"not {seeds}")
         state, done_iterations = checkpoint.restore_state(run_dir, jax.eval_shape(init, keys))
         _truncate_metrics(run_dir / METRICS_FILE, done_iterations)
     else:
         if existing is not None:
-            raise UserError(f"{run_dir} already holds a run (checkpoint {existing}); resume it or choose another folder")
+            raise UserError(f"{run_dir} already holds a run (checkpoint {existing}); resume it or choose another "
+                            "folder")
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / METRICS_FILE).write_text("")
         state = init(keys)
@@ -135,8 +143,7 @@ def run_training(trainer: Trainer, run_dir: str | Path, seeds: Sequence[int] = (
             state, metrics = seeds_chunk_function(trainer, length)(state)
             host = jax.device_get(metrics)
             elapsed = time.perf_counter() - started
-            for line in metric_lines(host, seeds):
-                log.write(json.dumps(line) + "\n")
+            log.writelines(json.dumps(line) + "\n" for line in metric_lines(host, seeds))
             log.flush()
             iteration = int(np.asarray(host["charts/train_iterations"])[0, -1])
             chunks_run += 1

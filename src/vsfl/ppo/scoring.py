@@ -126,7 +126,7 @@ def make_rollout_and_score(config: PPOConfig, env_params, networks: Networks, en
             if levels.ball.shape[0] != config.num_envs:
                 raise ValueError(f"a training rollout needs num_envs = {config.num_envs} levels, "
                                  f"got {levels.ball.shape[0]}")
-            flat = lambda x: x.reshape((steps,) + x.shape[2:])  # noqa: E731
+            flat = lambda x: x.reshape((steps,) + x.shape[2:])
             batch = Batch(obs=flat(traj.obs), actions=flat(traj.actions), log_probs=flat(traj.log_probs),
                           advantages=flat(advantages), returns=flat(returns), values=flat(traj.values))
             runner, loss_metrics = update(runner, update_key, batch)

@@ -97,7 +97,7 @@ def measure_ours(config: PPOConfig | None = None, repeats: int = 3, log: Callabl
 
     advantages, returns = gae(traj.rewards, traj.values, traj.terminated, traj.truncated, traj.truncation_values,
                               last_value, config.gamma, config.gae_lambda)
-    flat = lambda x: x.reshape((config.batch_size,) + x.shape[2:])  # noqa: E731
+    flat = lambda x: x.reshape((config.batch_size,) + x.shape[2:])
     batch = Batch(obs=flat(traj.obs), actions=flat(traj.actions), log_probs=flat(traj.log_probs),
                   advantages=flat(advantages), returns=flat(returns), values=flat(traj.values))
     all_epochs = config.replace(target_kl=None)
@@ -176,11 +176,11 @@ def format_report(results: dict) -> list[str]:
         return f"{a / b:.2f}x" if b else "-"
 
     if base:
+        rollout_ratio = ratio(ours["rollout_steps_per_s"], base["rollout_steps_per_s"])
         lines.append(f"| rollout (simulate + act), steps/s | {ours['rollout_steps_per_s']:,.0f} | "
-                     f"{base['rollout_steps_per_s']:,.0f} | {ratio(ours['rollout_steps_per_s'], base['rollout_steps_per_s'])}"
-                     f" | >= {TARGETS['rollout_ratio']:.0f}x |")
-        lines.append(f"| update per 16,384-step iteration (30 epochs), s | {ours['update_s']:.2f} | {base['update_s']:.2f}"
-                     f" | {ratio(base['update_s'], ours['update_s'])} faster | |")
+                     f"{base['rollout_steps_per_s']:,.0f} | {rollout_ratio} | >= {TARGETS['rollout_ratio']:.0f}x |")
+        lines.append(f"| update per 16,384-step iteration (30 epochs), s | {ours['update_s']:.2f} | "
+                     f"{base['update_s']:.2f} | {ratio(base['update_s'], ours['update_s'])} faster | |")
     else:
         lines.append(f"| rollout (simulate + act), steps/s | {ours['rollout_steps_per_s']:,.0f} | - | - | |")
         lines.append(f"| update per iteration (30 epochs), s | {ours['update_s']:.2f} | - | - | |")

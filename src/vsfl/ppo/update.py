@@ -14,7 +14,6 @@ from vsfl.ppo.losses import LossTerms, ppo_loss
 from vsfl.ppo.networks import Networks
 from vsfl.ppo.runner import Runner, learning_rate_at, make_optimizer
 
-
 UPDATE_METRIC_KEYS = (
     "losses/total", "losses/policy", "losses/value", "losses/entropy", "losses/approx_kl",
     "losses/last_epoch_approx_kl", "losses/clip_fraction", "losses/grad_norm", "losses/explained_variance",
