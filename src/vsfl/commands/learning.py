@@ -1,0 +1,185 @@
+"""`vsfl train`, `vsfl eval`, `vsfl finetune` and `vsfl plot` (docs/experiments.md).
+
+    vsfl train --method dr|plr|accel|sfl|v-uniform|v-plr|v-accel|v-sfl [--pool POOL] --steps N
+               --seeds S --out RUN_DIR [--preset cpu|paper|tiny] [--resume] [--eval-every K]
+               [--eval-suites S,S|none] [--eval-levels PATH] [--eval-episodes E] [--lr LR]
+    vsfl eval RUN_DIR|CKPT [--suite S ...] [--levels PATH ...] [--episodes 20] [--greedy] [--out DIR]
+    vsfl finetune --from RUN_DIR|CKPT|scratch --levels SUITE[,SUITE]|PATH --steps N --out DIR
+               [--mode multi|single] [--critic-from RUN_DIR] [--preset cpu] [--resume]
+    vsfl plot RUN_DIR [RUN_DIR ...] --out DIR [--label NAME ...]
+
+Bad arguments (unknown method or preset, a missing pool or checkpoint, --resume on a folder
+without a run) are one line on stderr and exit code 2.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from vsfl.errors import UserError
+
+
+def _console():
+    from rich.console import Console
+
+    return Console(stderr=True)
+
+
+def _suites_option(value: str | None) -> list[str] | None:
+    """"a,b" -> [a, b]; "none" -> []; None -> None (every present suite)."""
+    if value is None:
+        return None
+    if value.strip().lower() == "none":
+        return []
+    return [s.strip() for s in value.split(",") if s.strip()]
+
+
+def _check_same(stored, given, option: str, run_dir: Path) -> None:
+    if given is not None and given != stored:
+        raise UserError(f"cannot resume {run_dir}: it was started with {option} {stored}, not {given}")
+
+
+def train(
+    method: Annotated[str | None, typer.Option(help="dr, plr, accel, sfl, v-uniform, v-plr, v-accel or v-sfl.")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (created; must be new unless --resume).")] = None,
+    steps: Annotated[int | None, typer.Option(help="Training agent-steps per seed (default: the preset's).")] = None,
+    seeds: Annotated[int | None, typer.Option(help="Seeds 0..S-1, vmapped in one process [default: 1].")] = None,
+    pool: Annotated[str | None, typer.Option(help="Level pool of a v- method (default: the shipped pool).")] = None,
+    preset: Annotated[str | None, typer.Option(help="tiny, cpu or paper [default: cpu].")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")] = False,
+    eval_every: Annotated[int | None, typer.Option(help="Iterations between zero-shot evaluations (0: start and end only).")] = None,
+    eval_suites: Annotated[str | None, typer.Option(help="Test suites, comma-separated, or 'none' [default: all present].")] = None,
+    eval_levels: Annotated[list[str] | None, typer.Option(help="More test levels: a folder or pool file (repeatable).")] = None,
+    eval_episodes: Annotated[int | None, typer.Option(help="Episodes per test level (default: the preset's).")] = None,
+    lr: Annotated[float | None, typer.Option(help="Adam learning rate (default 2.5e-4, see docs/ppo.md).")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+    stop_after_chunks: Annotated[int | None, typer.Option(hidden=True, help="Stop after N chunks (split a run).")] = None,
+) -> None:
+    """Train a policy with a curriculum method until the training-step budget is spent.
+
+    Several seeds run vmapped in one process; zero-shot success on the test suites is written to
+    RUN_DIR/eval.jsonl every --eval-every iterations, metrics to RUN_DIR/metrics.jsonl,
+    checkpoints to RUN_DIR/checkpoints/. Steps spent only on scoring levels (PLR's new levels,
+    SFL's success estimates) are counted apart from the training steps.
+    """
+    from vsfl.experiments import train_run
+
+    if out is None:
+        raise UserError("--out RUN_DIR is required")
+    console = _console()
+    if resume:
+        spec, level_pool = train_run.load_run(out)
+        _check_same(spec.method, method, "--method", out)
+        _check_same(spec.preset, preset, "--preset", out)
+        _check_same(len(spec.seeds), seeds, "--seeds", out)
+        if steps is not None:
+            from vsfl.experiments.presets import budget_config
+
+            _check_same(spec.ppo.total_timesteps, budget_config(spec.ppo, steps).total_timesteps, "--steps", out)
+        _check_same(spec.ppo.learning_rate, lr, "--lr", out)
+        if pool is not None and spec.pool is not None:
+            _check_same(spec.pool["path"], pool, "--pool", out)
+    else:
+        spec, level_pool = train_run.resolve_spec(
+            method, preset=preset or "cpu", steps=steps, seeds=1 if seeds is None else seeds, pool=pool, lr=lr,
+            eval_every=eval_every, eval_suites=_suites_option(eval_suites), eval_levels=eval_levels,
+            eval_episodes=eval_episodes)
+    config = spec.ppo
+    pool_note = "" if level_pool is None else f", pool {spec.pool['path']} ({level_pool.size} levels, hash {spec.pool['hash']})"
+    console.print(f"{'resuming' if resume else 'training'} {spec.method} ({spec.preset} preset): "
+                  f"{config.total_timesteps:,} training steps x {len(spec.seeds)} seed(s), "
+                  f"{config.num_envs} envs x {config.num_steps} steps per iteration{pool_note}")
+    _, finished = train_run.train(spec, level_pool, out, resume=resume, progress=not quiet,
+                                  stop_after_chunks=stop_after_chunks, console=console)
+    console.print(f"{'finished' if finished else 'stopped (resume with --resume)'}: {out}")
+
+
+def evaluate(
+    path: Annotated[Path, typer.Argument(metavar="RUN_DIR|CKPT", help="A run folder (its latest checkpoint) or one checkpoint folder.")],
+    suite: Annotated[list[str] | None, typer.Option("--suite", help="Test suite (repeatable) [default: all present, unless --levels].")] = None,
+    levels: Annotated[list[str] | None, typer.Option(help="Test levels: a folder of level files, a pool or suite file (repeatable).")] = None,
+    episodes: Annotated[int, typer.Option(help="Episodes per level (stochastic policy).")] = 20,
+    greedy: Annotated[bool, typer.Option("--greedy", help="Argmax actions (one episode per level: the game is deterministic).")] = False,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for eval.json and eval.csv [default: RUN_DIR/eval-<iteration>].")] = None,
+    seed: Annotated[int, typer.Option(help="Seed of the episodes' random draws.")] = 0,
+) -> None:
+    """Zero-shot success of a checkpoint, per level and per set, for every seed of the run."""
+    from vsfl.experiments import evaluate as ev
+    from vsfl.experiments.testsets import evaluation_sets
+    from vsfl.ppo import checkpoint
+
+    root, iteration = checkpoint._locate(path)
+    suites = suite if suite else (None if not levels else [])
+    sets, notes = evaluation_sets(suites, levels)
+    console = _console()
+    for note in notes:
+        console.print(f"note: {note}")
+    result = ev.evaluate_checkpoint(root / str(iteration), sets, episodes=episodes, greedy=greedy, seed=seed,
+                                    notes=notes)
+    target = out if out is not None else root.parent / f"eval-{iteration}"
+    written = ev.write_result(target, result)
+    from rich.console import Console
+
+    Console().print(ev.result_table(result))
+    console.print("wrote " + ", ".join(str(p) for p in written))
+
+
+def finetune(
+    source: Annotated[str | None, typer.Option("--from", help="A run folder, a checkpoint folder or 'scratch'.")] = None,
+    levels: Annotated[str | None, typer.Option(help="SUITE[,SUITE] or a folder / pool / suite file to fine-tune on.")] = None,
+    steps: Annotated[int | None, typer.Option(help="Fine-tuning agent-steps per lane (default: the preset's).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (created; must be new unless --resume).")] = None,
+    mode: Annotated[str, typer.Option(help="multi: all levels together; single: each level alone.")] = "multi",
+    critic_from: Annotated[str | None, typer.Option(help="Take the critic from this run's checkpoint (critic swap).")] = None,
+    preset: Annotated[str | None, typer.Option(help="tiny, cpu or paper [default: cpu].")] = None,
+    seeds: Annotated[int | None, typer.Option(help="Seeds of a --from scratch run [default: 1].")] = None,
+    lr: Annotated[float | None, typer.Option(help="Adam learning rate (default 2.5e-4).")] = None,
+    eval_every: Annotated[int | None, typer.Option(help="Iterations between evaluations on the fine-tuning levels.")] = None,
+    eval_episodes: Annotated[int | None, typer.Option(help="Episodes per level (default: the preset's).")] = None,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+    stop_after_chunks: Annotated[int | None, typer.Option(hidden=True)] = None,
+) -> None:
+    """Fine-tune a trained policy (or a fresh one) on given levels (thesis §5.3)."""
+    from vsfl.experiments import finetune as ft
+
+    if out is None:
+        raise UserError("--out DIR is required")
+    console = _console()
+    if resume:
+        spec, level_set = ft.load_run(out)
+    else:
+        spec, level_set = ft.resolve_spec(source, levels, steps, preset=preset or "cpu", mode=mode,
+                                          critic_from=critic_from, seeds=seeds, lr=lr, eval_every=eval_every,
+                                          eval_episodes=eval_episodes)
+    critic = f", critic from {spec.critic_from}" if spec.critic_from else ""
+    console.print(f"{'resuming' if resume else 'fine-tuning'} {spec.source}{critic} on {level_set.name} "
+                  f"({level_set.size} levels, {spec.mode}-task): {spec.ppo.total_timesteps:,} steps per lane")
+    _, finished = ft.finetune(spec, level_set, out, resume=resume, progress=not quiet,
+                              stop_after_chunks=stop_after_chunks, console=console)
+    console.print(f"{'finished' if finished else 'stopped (resume with --resume)'}: {out}")
+
+
+def plot(
+    runs: Annotated[list[Path], typer.Argument(metavar="RUN_DIR...", help="Training and fine-tuning run folders.")],
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for the PNGs and summary.md.")] = None,
+    label: Annotated[list[str] | None, typer.Option(help="Legend label per run, in order (repeatable).")] = None,
+) -> None:
+    """Zero-shot curves and box plots (Figures 5.3, 5.4), fine-tuning curves (5.6, 5.7, 5.8)."""
+    from vsfl.experiments.plots import make_plots
+
+    if out is None:
+        raise UserError("--out DIR is required")
+    written = make_plots(runs, out, label)
+    print((out / "summary.md").read_text(), end="")
+    _console().print("wrote " + ", ".join(str(p) for p in written))
+
+
+def register(app: typer.Typer) -> None:
+    app.command("train")(train)
+    app.command("eval")(evaluate)
+    app.command("finetune")(finetune)
+    app.command("plot")(plot)

@@ -1,0 +1,238 @@
+"""Zero-shot evaluation: success rate per level and per test set, for every lane (seed) of a run.
+
+Protocol (thesis §5.2, 20 episodes per level by default): every (level, episode) pair is a fresh
+environment on that level, played by the policy to the end of its first episode (at most
+`EnvParams.max_decisions` decisions = 15 s); a level's success rate is the fraction of its
+episodes that were solved. Actions are sampled from the policy (stochastic, the thesis'
+protocol) or its argmax (`greedy`; the game is deterministic, so one greedy episode per level
+says all and `episodes` is set to 1).
+
+All pairs of all sets go through the batched env at once: the pair axis is cut into one shard
+per JAX device (`jax.pmap`; the CPU cores, see `vsfl._jax_setup`) and, on each device, into
+chunks of at most `chunk_size` envs played one after another (`lax.map`) to bound memory; the
+lanes (seeds) are vmapped. Random draws depend on the key, the pair layout and the number of
+devices, so an evaluation is reproducible on the same machine.
+
+    evaluator = Evaluator(networks, env_params, sets, episodes=20)
+    success = evaluator(params, key)   # {set name: f32 [lanes, levels]}, params with a lane axis
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vsfl.errors import UserError
+from vsfl.experiments.testsets import LevelSet
+from vsfl.game.level_arrays import LevelArrays
+from vsfl.ppo.networks import Networks
+from vsfl.ppo.rollout import make_play
+from vsfl.ppo.scoring import episode_index
+
+EVAL_FILE = "eval.jsonl"
+"""Zero-shot evaluations during a run: one line per evaluation and lane."""
+
+
+def make_first_episode_solved(env_params, networks: Networks, greedy: bool = False):
+    """`solved(params, key, levels[N]) -> bool[N]`: whether each env's first episode was solved
+    (one lane's params, no lane axis)."""
+    play = make_play(env_params, networks, env_params.max_decisions, record=False, greedy=greedy)
+
+    def solved(params, key, levels):
+        outcomes, _ = play(params, key, levels)
+        first = episode_index(outcomes.done) == 0
+        return jnp.any(jnp.logical_and(outcomes.solved, first), axis=0)
+
+    return solved
+
+
+def _take(levels: LevelArrays, index: np.ndarray) -> LevelArrays:
+    return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[index]), levels)
+
+
+class Evaluator:
+    """Success rates of every level of `sets` (shared by all lanes) or, with `lane_levels`, of
+    one level per lane (single-task fine-tuning: lane i plays only `lane_levels[i]`).
+
+    __call__(params, key) -> {set name: np.ndarray f32 [lanes, levels of the set]}; params have a
+    leading lane axis. With `lane_levels` the result is {name: [lanes, 1]}.
+    """
+
+    def __init__(self, networks: Networks, env_params, sets: Sequence[LevelSet] = (), *, episodes: int = 20,
+                 greedy: bool = False, chunk_size: int = 2048, lane_levels: LevelArrays | None = None,
+                 lane_set_name: str = "level", devices: int | None = None):
+        if episodes < 1:
+            raise UserError(f"--episodes must be at least 1, got {episodes}")
+        self.greedy = greedy
+        self.episodes = 1 if greedy else episodes
+        self.per_lane = lane_levels is not None
+        if self.per_lane:
+            self.sizes = {lane_set_name: 1}
+            base = lane_levels
+            level_index = np.zeros(1, np.int64)
+        else:
+            if not sets:
+                raise UserError("nothing to evaluate: no test set")
+            self.sizes = {s.name: s.size for s in sets}
+            base = jax.tree.map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]), *[s.arrays for s in sets])
+            level_index = np.arange(sum(self.sizes.values()))
+        pairs = np.repeat(level_index, self.episodes)  # pair p plays level pairs[p]
+        self.num_pairs = len(pairs)
+        self.devices = devices or jax.local_device_count()
+        if self.num_pairs < self.devices:
+            self.devices = 1
+        per_device = -(-self.num_pairs // self.devices)
+        self.chunk = min(chunk_size, per_device)
+        num_chunks = -(-per_device // self.chunk)
+        padded = self.devices * num_chunks * self.chunk
+        pairs = np.concatenate([pairs, np.full(padded - self.num_pairs, pairs[0])])
+        shape = (self.devices, num_chunks, self.chunk)
+        if self.per_lane:  # [lanes, D, chunks, chunk] -> the lane axis after the device axis
+            self.levels = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[:, None][:, pairs].reshape(
+                (x.shape[0],) + shape + x.shape[1:]).swapaxes(0, 1)), base)
+        else:
+            self.levels = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[pairs].reshape(shape + x.shape[1:])), base)
+        solved = make_first_episode_solved(env_params, networks, greedy)
+
+        def one_lane(params, key, levels):  # levels [chunks, chunk]
+            keys = jax.random.split(key, levels.ball.shape[0])
+            return jax.lax.map(lambda args: solved(params, args[1], args[0]), (levels, keys))
+
+        lanes = jax.vmap(one_lane, in_axes=(0, 0, 0 if self.per_lane else None))
+
+        def on_device(params, key, levels, device):
+            # Every lane and device draws its own episodes (lanes of untrained, near-uniform
+            # policies would otherwise play the same actions).
+            num_lanes = jax.tree.leaves(params)[0].shape[0]
+            keys = jax.vmap(lambda lane: jax.random.fold_in(jax.random.fold_in(key, device), lane))(
+                jnp.arange(num_lanes))
+            return lanes(params, keys, levels)
+
+        if self.devices > 1:
+            self._run = jax.pmap(on_device, in_axes=(None, None, 0, 0))
+        else:
+            self._run = jax.jit(lambda p, k, lv, d: on_device(p, k, lv[0], d[0])[None])
+
+    def __call__(self, params, key) -> dict[str, np.ndarray]:
+        params = jax.device_get(params)  # replicated by pmap; may arrive sharded by the training loop
+        out = self._run(params, key, self.levels, jnp.arange(self.devices))  # [D, lanes, chunks, chunk]
+        out = np.asarray(jax.device_get(out)).swapaxes(0, 1)
+        lanes = out.shape[0]
+        solved = out.reshape(lanes, -1)[:, : self.num_pairs].reshape(lanes, -1, self.episodes)
+        rates = solved.mean(axis=2).astype(np.float32)
+        result, start = {}, 0
+        for name, size in self.sizes.items():
+            result[name] = rates[:, start:start + size]
+            start += size
+        return result
+
+
+def summarise(success: dict[str, np.ndarray]) -> dict[str, dict[str, Any]]:
+    """Per set: mean success per lane, its mean over lanes and the standard error over lanes
+    (0 with one lane)."""
+    out = {}
+    for name, rates in success.items():
+        per_lane = rates.mean(axis=1)
+        se = float(per_lane.std(ddof=1) / math.sqrt(len(per_lane))) if len(per_lane) > 1 else 0.0
+        out[name] = {"per_lane": per_lane.tolist(), "mean": float(per_lane.mean()), "se": se}
+    return out
+
+
+def eval_lines(iteration: int, lanes: Sequence[dict], success: dict[str, np.ndarray],
+               progress: dict[str, Sequence[int]], episodes: int, greedy: bool) -> list[dict]:
+    """The eval.jsonl lines of one evaluation: one per lane, with its label fields (seed, ...),
+    its step counters (`progress`: name -> per-lane values), `eval/<set>/success` (the set's
+    mean) and `eval/<set>/levels` (per-level success rates)."""
+    lines = []
+    for i, lane in enumerate(lanes):
+        line: dict[str, Any] = {"iteration": int(iteration), **lane}
+        line.update({k: int(v[i]) for k, v in progress.items()})
+        line.update({"episodes": episodes, "greedy": greedy})
+        for name, rates in success.items():
+            line[f"eval/{name}/success"] = float(rates[i].mean())
+            line[f"eval/{name}/levels"] = [round(float(v), 4) for v in rates[i]]
+        lines.append(line)
+    return lines
+
+
+# ------------------------------------------------------------------------------ from a checkpoint
+def lane_params(params, run_info: dict):
+    """The checkpoint's params with a lane axis (a run that did not vmap gets one of size 1)."""
+    if "lanes" in run_info or "num_seeds" in run_info:
+        return params
+    return jax.tree.map(lambda x: jnp.asarray(x)[None], params)
+
+
+def lane_labels(run_info: dict, lanes: int) -> list[dict]:
+    """The label of each lane of a checkpoint: run info "lanes", else {"seed": s}."""
+    if "lanes" in run_info:
+        return [dict(lane) for lane in run_info["lanes"]]
+    seeds = run_info.get("seeds") or list(range(lanes))
+    return [{"seed": int(s)} for s in seeds]
+
+
+def evaluate_checkpoint(path: str | Path, sets: Sequence[LevelSet], episodes: int = 20, greedy: bool = False,
+                        seed: int = 0, notes: Sequence[str] = ()) -> dict[str, Any]:
+    """Evaluate every lane of a checkpoint (a run folder's latest, or one checkpoint folder) on
+    `sets`. Returns the result object `write_result` stores (checkpoint, iteration, lanes, their
+    step counters, per set: level names, per-lane per-level success, summary)."""
+    from vsfl.ppo import checkpoint
+
+    config, networks, params, run_info = checkpoint.load_policy(path)
+    root, iteration = checkpoint._locate(path)
+    params = lane_params(params, run_info)
+    lanes = int(jax.tree.leaves(params)[0].shape[0])
+    evaluator = Evaluator(networks, config.env_params(), sets, episodes=episodes, greedy=greedy)
+    success = evaluator(params, jax.random.PRNGKey(seed))
+    return {
+        "checkpoint": str(root / str(iteration)),
+        "iteration": iteration,
+        "method": run_info.get("method"),
+        "lanes": lane_labels(run_info, lanes),
+        "train_steps": run_info.get("train_steps"),
+        "score_steps": run_info.get("score_steps"),
+        "episodes": evaluator.episodes,
+        "greedy": greedy,
+        "devices": evaluator.devices,
+        "seed": seed,
+        "notes": list(notes),
+        "sets": {s.name: {"levels": s.names, "success": success[s.name].round(4).tolist()} for s in sets},
+        "summary": summarise(success),
+    }
+
+
+def write_result(out_dir: str | Path, result: dict[str, Any]) -> list[Path]:
+    """Write `result` as out_dir/eval.json and out_dir/eval.csv (set, level, lane, seed,
+    success). Returns the paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "eval.json").write_text(json.dumps(result, indent=1) + "\n")
+    rows = ["set,level,lane,seed,success"]
+    for name, data in result["sets"].items():
+        for lane, (label, rates) in enumerate(zip(result["lanes"], data["success"])):
+            rows.extend(f"{name},{level},{lane},{label.get('seed', '')},{rate}" for level, rate in
+                        zip(data["levels"], rates))
+    (out / "eval.csv").write_text("\n".join(rows) + "\n")
+    return [out / "eval.json", out / "eval.csv"]
+
+
+def result_table(result: dict[str, Any]):
+    """A rich Table: set, levels, success mean +- standard error over lanes, per-lane means."""
+    from rich.table import Table
+
+    lanes = len(result["lanes"])
+    mode = "greedy" if result["greedy"] else f"{result['episodes']} stochastic episodes per level"
+    table = Table(title=f"zero-shot success ({mode}; {lanes} lane(s); checkpoint {result['iteration']})")
+    for column in ("set", "levels", "success", "± s.e.", "per lane"):
+        table.add_column(column, justify="left" if column in ("set", "per lane") else "right")
+    for name, summary in result["summary"].items():
+        table.add_row(name, str(len(result["sets"][name]["levels"])), f"{100 * summary['mean']:.1f}%",
+                      f"{100 * summary['se']:.1f}", " ".join(f"{100 * v:.0f}%" for v in summary["per_lane"]))
+    return table

@@ -1,0 +1,311 @@
+"""Fine-tuning (thesis §5.3): PPO on given levels, starting from a trained run's parameters or
+from scratch, all parameters trainable.
+
+* multi-task (`mode="multi"`, Figure 5.7): every episode on a level drawn uniformly from all
+  the given sets together (e.g. procedural-shift + procedural-rotate, 1.5 M steps in the paper
+  preset); one lane per seed of the source run;
+* single-task (`mode="single"`, Figure 5.6): each level alone; one lane per (seed, level), all
+  vmapped in one program, each lane always resetting to its own level;
+* critic swap (Figure 5.8): `critic_from` replaces the critic parameters of each source seed by
+  those of the same seed of another run (lane i gets seed i's critic; a one-seed run's critic
+  goes to every lane) before fine-tuning starts.
+
+The source checkpoint gives the network shape; everything else (envs, steps, epochs, learning
+rate and its annealing over the fine-tuning budget) comes from the preset. The optimiser starts
+fresh and the step counters at 0. The run folder holds run.json (kind "finetune"), levels.json
+(the levels fine-tuned on), metrics.jsonl, eval.jsonl (success on the fine-tuning levels, each
+lane on its own level in single-task mode) and checkpoints/, as a training run does.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+import jax
+import jax.numpy as jnp
+
+from vsfl import __version__
+from vsfl.curriculum.common import make_pool_source
+from vsfl.errors import UserError
+from vsfl.experiments import evaluate as ev
+from vsfl.experiments.loop import RUN_FILE, Program, progress_of, run_loop
+from vsfl.experiments.presets import budget_config, get_preset
+from vsfl.experiments.testsets import LevelSet, load_level_set, merge_sets, read_levels, write_levels
+from vsfl.ppo import checkpoint
+from vsfl.ppo.config import PPOConfig
+from vsfl.ppo.networks import make_networks
+from vsfl.ppo.runner import Runner, init_runner, make_optimizer
+from vsfl.ppo.scoring import make_rollout_and_score
+from vsfl.ppo.train import TrainState
+
+LEVELS_FILE = "levels.json"
+SCRATCH = "scratch"
+NETWORK_FIELDS = ("object_hidden", "object_embed", "action_hidden", "action_embed", "mlp_hidden", "activation")
+"""PPOConfig fields that fix the parameters' shapes: taken from the source checkpoint."""
+MODES = ("multi", "single")
+
+
+@dataclasses.dataclass
+class FinetuneSpec:
+    """Everything that defines a fine-tuning run (what run.json records)."""
+
+    source: str
+    source_method: str | None
+    source_iteration: int | None
+    critic_from: str | None
+    critic_method: str | None
+    mode: str
+    level_specs: list[str]
+    preset: str
+    seeds: list[int]
+    ppo: PPOConfig
+    eval_episodes: int
+    eval_every: int
+
+    def to_json(self) -> dict:
+        return {"kind": "finetune", "source": self.source, "source_method": self.source_method,
+                "source_iteration": self.source_iteration, "critic_from": self.critic_from,
+                "critic_method": self.critic_method, "mode": self.mode, "levels": self.level_specs,
+                "preset": self.preset, "seeds": self.seeds, "ppo": self.ppo.to_dict(), "steps": self.ppo.total_timesteps,
+                "eval": {"episodes": self.eval_episodes, "every": self.eval_every}, "vsfl_version": __version__}
+
+
+def parse_level_specs(levels: str) -> list[str]:
+    """"SUITE[,SUITE]" or a path -> the list of level specs."""
+    if Path(levels).exists():
+        return [levels]
+    specs = [s.strip() for s in levels.split(",") if s.strip()]
+    if not specs:
+        raise UserError("--levels is empty: give SUITE[,SUITE] or a folder or pool file")
+    return specs
+
+
+def load_finetune_levels(specs: list[str]) -> LevelSet:
+    """The fine-tuning levels: one set, or the union of several (level names "<set>/<name>")."""
+    sets = [load_level_set(spec) for spec in specs]
+    return sets[0] if len(sets) == 1 else merge_sets(sets, "+".join(s.name for s in sets))
+
+
+def _source_params(source: str):
+    """(config, params with a lane axis, run info, iteration) of a checkpoint."""
+    config, _, params, info = checkpoint.load_policy(source)
+    _, iteration = checkpoint._locate(source)
+    return config, ev.lane_params(params, info), info, iteration
+
+
+def resolve_spec(source: str | None, levels: str | None, steps: int | None, preset: str = "cpu",
+                 mode: str = "multi", critic_from: str | None = None, seeds: int | None = None,
+                 lr: float | None = None, eval_every: int | None = None,
+                 eval_episodes: int | None = None) -> tuple[FinetuneSpec, LevelSet]:
+    """A `FinetuneSpec` and its levels from command-line values. Raises `UserError` for a
+    missing source or levels, a checkpoint that does not exist, an unknown mode or preset, or a
+    critic run whose seeds do not pair with the source's."""
+    if source is None:
+        raise UserError(f"--from is required: a run folder, a checkpoint or '{SCRATCH}'")
+    if levels is None:
+        raise UserError("--levels is required: SUITE[,SUITE] or a folder or pool file")
+    if mode not in MODES:
+        raise UserError(f"unknown --mode {mode!r}; known: {', '.join(MODES)}")
+    chosen = get_preset(preset)
+    if lr is not None and lr <= 0:
+        raise UserError(f"--lr must be positive, got {lr}")
+    config = chosen.ppo_config(learning_rate=lr)
+    source_method = source_iteration = None
+    if source == SCRATCH:
+        seed_list = list(range(1 if seeds is None else seeds))
+        if not seed_list:
+            raise UserError(f"--seeds must be at least 1, got {seeds}")
+    else:
+        if seeds is not None:
+            raise UserError("--seeds is only for --from scratch (a checkpoint brings its own seeds)")
+        source_config, source_params, info, source_iteration = _source_params(source)
+        config = config.replace(**{f: getattr(source_config, f) for f in NETWORK_FIELDS})
+        source_method = info.get("method")
+        labels = ev.lane_labels(info, int(jax.tree.leaves(source_params)[0].shape[0]))
+        seed_list = [int(label.get("seed", i)) for i, label in enumerate(labels)]
+        if len(set(seed_list)) != len(seed_list):
+            raise UserError(f"--from {source}: its lanes are not one per seed ({labels[:3]}...); give a training run")
+    critic_method = None
+    if critic_from is not None:
+        critic_config, critic_params, critic_info, _ = _source_params(critic_from)
+        if any(getattr(critic_config, f) != getattr(config, f) for f in NETWORK_FIELDS):
+            raise UserError(f"--critic-from {critic_from}: its networks have another shape than the source's")
+        critic_lanes = int(jax.tree.leaves(critic_params)[0].shape[0])
+        if critic_lanes not in (1, len(seed_list)):
+            raise UserError(f"--critic-from {critic_from} has {critic_lanes} seeds; the source has {len(seed_list)}")
+        critic_method = critic_info.get("method")
+    config = budget_config(config, chosen.finetune_steps if steps is None else steps)
+    every = chosen.eval_every if eval_every is None else eval_every
+    episodes = chosen.eval_episodes if eval_episodes is None else eval_episodes
+    if every < 0 or episodes < 1:
+        raise UserError("--eval-every must be >= 0 and --eval-episodes >= 1")
+    specs = parse_level_specs(levels)
+    level_set = load_finetune_levels(specs)
+    spec = FinetuneSpec(source=source, source_method=source_method, source_iteration=source_iteration,
+                        critic_from=critic_from, critic_method=critic_method, mode=mode, level_specs=specs,
+                        preset=preset, seeds=seed_list, ppo=config, eval_episodes=episodes, eval_every=every)
+    return spec, level_set
+
+
+def lanes_of(spec: FinetuneSpec, levels: LevelSet) -> list[dict]:
+    """One label per lane: {"seed"} (multi) or {"seed", "level"} (single, seed-major)."""
+    if spec.mode == "multi":
+        return [{"seed": s} for s in spec.seeds]
+    return [{"seed": s, "level": name} for s in spec.seeds for name in levels.names]
+
+
+def initial_params(spec: FinetuneSpec):
+    """The starting parameters [seeds] (source or fresh) with the critic swapped in if asked."""
+    networks = make_networks(spec.ppo)
+    if spec.source == SCRATCH:
+        keys = jnp.stack([jax.random.PRNGKey(s) for s in spec.seeds])
+        params = jax.jit(jax.vmap(networks.init))(keys)
+    else:
+        _, params, _, _ = _source_params(spec.source)
+    params = jax.tree.map(jnp.asarray, params)
+    if spec.critic_from is not None:
+        _, critic_params, _, _ = _source_params(spec.critic_from)
+        critic = jax.tree.map(jnp.asarray, critic_params["critic"])
+        lanes = len(spec.seeds)
+        critic = jax.tree.map(lambda x: jnp.broadcast_to(x, (lanes,) + x.shape[1:]), critic)
+        params = {**params, "critic": critic}
+    return params
+
+
+def make_program(spec: FinetuneSpec, levels: LevelSet) -> Program:
+    """The loop program of a fine-tuning run (see the module docstring)."""
+    config = spec.ppo
+    networks = make_networks(config)
+    rollout_and_score = make_rollout_and_score(config, config.env_params(), networks)
+    lanes = lanes_of(spec, levels)
+    source = make_pool_source(levels.arrays)
+    optimizer = make_optimizer(config)
+
+    def initial_state():
+        params = initial_params(spec)
+        if spec.mode == "single":  # seed-major: lane (i, j) = seed i on level j
+            n = levels.size
+            params = jax.tree.map(lambda x: jnp.repeat(x, n, axis=0), params)
+            lane_level = jax.tree.map(lambda x: jnp.tile(x, (len(spec.seeds),) + (1,) * (x.ndim - 1)),
+                                      levels.arrays)
+            seeds = [lane["seed"] * 1_000_003 + j for lane, j in zip(lanes, list(range(n)) * len(spec.seeds))]
+        else:
+            lane_level = None
+            seeds = [lane["seed"] for lane in lanes]
+        keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+        zero = jnp.zeros((len(lanes),), jnp.int32)
+        runner = Runner(params=params, opt_state=jax.jit(jax.vmap(optimizer.init))(params), train_iterations=zero,
+                        train_steps=zero, score_steps=zero, gradient_steps=zero)
+        return TrainState(runner=runner, curriculum_state=lane_level,
+                          key=jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys))
+
+    def step(state: TrainState, index):
+        key, iteration_key = jax.random.split(state.key)
+        level_key, rollout_key = jax.random.split(iteration_key)
+        if spec.mode == "single":
+            train_levels = jax.tree.map(lambda x: jnp.broadcast_to(x, (config.num_envs,) + x.shape),
+                                        state.curriculum_state)
+            runner, scores, metrics = rollout_and_score(state.runner, rollout_key, train_levels, True)
+        else:
+            train_levels = jax.vmap(source)(jax.random.split(level_key, config.num_envs))
+            runner, scores, metrics = rollout_and_score(state.runner, rollout_key, train_levels, True, resample=source)
+        return TrainState(runner=runner, curriculum_state=state.curriculum_state, key=key), metrics
+
+    return Program(config=config, lanes=lanes, initial_state=initial_state, step=step)
+
+
+class FinetuneEvalHook:
+    """Success on the fine-tuning levels before, every `eval_every` iterations and at the end:
+    multi-task on every level (per source set too, when several), single-task each lane on its
+    own level. Lines go to eval.jsonl as in training runs."""
+
+    def __init__(self, run_dir: Path, spec: FinetuneSpec, levels: LevelSet, lanes: list[dict], console=None):
+        networks = make_networks(spec.ppo)
+        env_params = spec.ppo.env_params()
+        self.mode = spec.mode
+        if spec.mode == "single":
+            lane_levels = jax.tree.map(lambda x: jnp.tile(x, (len(spec.seeds),) + (1,) * (x.ndim - 1)), levels.arrays)
+            self.evaluator = ev.Evaluator(networks, env_params, episodes=spec.eval_episodes, lane_levels=lane_levels,
+                                          lane_set_name="level")
+        else:
+            self.evaluator = ev.Evaluator(networks, env_params, [levels], episodes=spec.eval_episodes)
+        self.level_names, self.set_of = levels.names, _set_of_levels(levels, spec.level_specs)
+        self.path = Path(run_dir) / ev.EVAL_FILE
+        self.lanes, self.every, self.console = lanes, spec.eval_every, console
+        self.last = 0
+
+    def __call__(self, state: TrainState, iteration: int, finished: bool) -> None:
+        if not (iteration == 0 or finished or (self.every > 0 and iteration // self.every > self.last // self.every)):
+            return
+        self.last = iteration
+        success = self.evaluator(state.runner.params, jax.random.fold_in(jax.random.PRNGKey(0), iteration))
+        if self.mode == "multi":
+            (name, rates), = success.items()
+            split = {part: rates[:, [i for i, s in enumerate(self.set_of) if s == part]]
+                     for part in dict.fromkeys(self.set_of)}
+            success = {"finetune": rates, **(split if len(split) > 1 else {})}
+        else:
+            success = {"finetune": success["level"]}
+        progress = progress_of(state)
+        lines = ev.eval_lines(iteration, self.lanes, success, {k: progress[k] for k in ("train_steps", "score_steps")},
+                              self.evaluator.episodes, False)
+        with open(self.path, "a") as f:
+            f.writelines(json.dumps(line) + "\n" for line in lines)
+        if self.console is not None:
+            rates = success["finetune"].mean(axis=1)
+            steps = sum(progress["train_steps"]) // max(len(self.lanes), 1)
+            self.console.print(f"eval @ iteration {iteration} ({steps:,} train steps/lane): fine-tuning levels "
+                               f"{100 * rates.mean():.1f}% (lanes {' '.join(f'{100 * r:.0f}%' for r in rates)})")
+
+
+def _set_of_levels(levels: LevelSet, specs: list[str]) -> list[str]:
+    """The source set of each level of a merged set ("<set>/<name>" names), or one set."""
+    if len(specs) == 1:
+        return [levels.name] * levels.size
+    return [name.split("/", 1)[0] for name in levels.names]
+
+
+def finetune(spec: FinetuneSpec, levels: LevelSet, run_dir: str | Path, *, resume: bool = False,
+             progress: bool = True, stop_after_chunks: int | None = None, console=None):
+    """Run or resume the fine-tuning run `spec` in `run_dir`. Returns (state, finished)."""
+    run_dir = Path(run_dir)
+    program = make_program(spec, levels)
+    hook = FinetuneEvalHook(run_dir, spec, levels, program.lanes, console)
+    if console is not None:
+        for note in levels.notes:
+            console.print(f"note: {note}")
+    if resume:
+        hook.last = checkpoint.latest_iteration(run_dir) or 0
+    else:
+        if checkpoint.latest_iteration(run_dir) is not None:
+            raise UserError(f"{run_dir} already holds a run; use --resume or another folder")
+        if run_dir.exists() and any(run_dir.iterdir()):
+            raise UserError(f"{run_dir} is not empty; choose another folder (or --resume a run there)")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        info = spec.to_json()
+        info["level_set"] = {"name": levels.name, "size": levels.size, "hash": levels.content_hash(),
+                             "left_out": levels.notes}
+        (run_dir / RUN_FILE).write_text(json.dumps(info, indent=1) + "\n")
+        write_levels(run_dir / LEVELS_FILE, levels)
+    run_info = {"kind": "finetune", "method": spec.source_method, "seeds": spec.seeds, "mode": spec.mode,
+                "critic_method": spec.critic_method}
+    return run_loop(program, run_dir, resume=resume, run_info=run_info, on_chunk=hook, progress=progress,
+                    stop_after_chunks=stop_after_chunks, label="finetune", extra_logs=(ev.EVAL_FILE,))
+
+
+def load_run(run_dir: str | Path) -> tuple[FinetuneSpec, LevelSet]:
+    """The spec and levels of an existing fine-tuning run (for --resume)."""
+    run_dir = Path(run_dir)
+    path = run_dir / RUN_FILE
+    if not path.is_file():
+        raise UserError(f"nothing to resume in {run_dir}: no {RUN_FILE} (not a fine-tuning run folder)")
+    data = json.loads(path.read_text())
+    if data.get("kind") != "finetune":
+        raise UserError(f"{run_dir} is a {data.get('kind')} run, not a fine-tuning run")
+    spec = FinetuneSpec(source=data["source"], source_method=data["source_method"],
+                        source_iteration=data["source_iteration"], critic_from=data["critic_from"],
+                        critic_method=data["critic_method"], mode=data["mode"], level_specs=data["levels"],
+                        preset=data["preset"], seeds=data["seeds"], ppo=PPOConfig.from_dict(data["ppo"]),
+                        eval_episodes=data["eval"]["episodes"], eval_every=data["eval"]["every"])
+    return spec, read_levels(run_dir / LEVELS_FILE)

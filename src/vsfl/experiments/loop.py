@@ -1,0 +1,230 @@
+"""The host loop of training and fine-tuning runs: jitted chunks of iterations over a lane axis
+(seeds, or seed x level pairs), run until every lane has spent its TRAINING-step budget.
+
+Why not `vsfl.ppo.driver.run_training`: it runs a fixed number of iterations
+(`PPOConfig.num_iterations`), but under PLR⊥ / ACCEL only about half of the iterations train
+(the new-level branch only scores), so a run must go on until `runner.train_iterations`
+reaches `num_iterations`; and SFL / V-SFL must get the iteration index unbatched so that their
+re-evaluation stays a real `lax.cond` under the vmap over seeds. This loop does both:
+
+* an iteration of lane l is `step(state_l, index)` with the loop index unbatched (vmap
+  in_axes None), then frozen (the state kept as it was) once the lane's budget is spent, so
+  lanes that finish early wait for the others without training further;
+* chunks of `iterations_per_chunk` iterations (`lax.scan`) run until every lane is done; the
+  lanes are sharded over the JAX devices when their number divides evenly, else on one device;
+* after each chunk: metric lines (`metrics.jsonl`, one per iteration and still-active lane),
+  a checkpoint (`vsfl.ppo.checkpoint`, step = iterations run), the progress bar (training
+  agent-steps of all lanes, with rate and ETA) and the `on_chunk` hook (evaluation).
+
+A resumed run restarts from its latest checkpoint, drops the metric and eval lines written after
+it and continues with the same jitted chunks and keys, so it ends exactly as an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vsfl.errors import UserError
+from vsfl.ppo import checkpoint
+from vsfl.ppo.config import PPOConfig
+from vsfl.ppo.train import TrainState
+
+METRICS_FILE = "metrics.jsonl"
+RUN_FILE = "run.json"
+COUNTERS = ("train_iterations", "train_steps", "score_steps", "gradient_steps")
+"""Runner counters added to every metric line as `charts/<name>`."""
+
+
+@dataclasses.dataclass
+class Program:
+    """What the loop runs.
+
+    config: the PPO config (its `num_iterations` is each lane's training-iteration budget).
+    lanes: one label dict per lane (e.g. {"seed": 0}), written into every metric line.
+    initial_state: host function -> TrainState with a leading lane axis (a fresh run's start;
+        also gives the pytree structure a resume restores into).
+    step: (TrainState of one lane, iteration index i32[] unbatched) -> (TrainState, metrics of
+        scalars), one iteration; jittable.
+    """
+
+    config: PPOConfig
+    lanes: list[dict]
+    initial_state: Callable[[], TrainState]
+    step: Callable[[TrainState, jax.Array], tuple[TrainState, dict]]
+
+
+def _json_value(x: Any):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+def truncate_jsonl(path: Path, last_iteration: int) -> None:
+    """Keep the lines of `path` whose "iteration" is at most `last_iteration` (a resume drops
+    what the checkpoint does not cover, and a line cut by a kill)."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            if json.loads(line)["iteration"] <= last_iteration:
+                kept.append(line)
+        except (json.JSONDecodeError, KeyError, TypeError):
+            continue
+    path.write_text("".join(k + "\n" for k in kept))
+
+
+def _frozen_step(program: Program):
+    num_iterations = program.config.num_iterations
+
+    def iteration(state: TrainState, index):
+        active = state.runner.train_iterations < num_iterations
+        new_state, metrics = program.step(state, index)
+        state = jax.tree.map(lambda new, old: jnp.where(active, new, old), new_state, state)
+        metrics = dict(metrics)
+        for name in COUNTERS:
+            metrics[f"charts/{name}"] = getattr(state.runner, name)
+        metrics["active"] = active
+        return state, metrics
+
+    return iteration
+
+
+def chunk_function(program: Program, devices: int):
+    """jit/pmap of `(state [lanes], start) -> (state, metrics [lanes, chunk])`."""
+    length = program.config.iterations_per_chunk
+    iteration = _frozen_step(program)
+
+    def one_lane(state, start):
+        return jax.lax.scan(iteration, state, start + jnp.arange(length, dtype=jnp.int32))
+
+    lanes = jax.vmap(one_lane, in_axes=(0, None))
+    if devices <= 1:
+        return jax.jit(lanes)
+    sharded = jax.pmap(lanes, in_axes=(0, None))
+
+    def run(state, start):
+        split = jax.tree.map(lambda x: x.reshape((devices, x.shape[0] // devices) + x.shape[1:]), state)
+        state, metrics = sharded(split, start)
+        merge = lambda x: x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])  # noqa: E731
+        return jax.tree.map(merge, state), jax.tree.map(merge, metrics)
+
+    return run
+
+
+def lane_devices(lanes: int) -> int:
+    """Devices the lanes are sharded over: all local devices when they divide the lanes evenly."""
+    devices = jax.local_device_count()
+    return devices if devices > 1 and lanes % devices == 0 else 1
+
+
+def metric_lines(metrics: dict[str, np.ndarray], lanes: Sequence[dict], start: int) -> list[dict]:
+    """Host metrics of a chunk ([lanes, n] per key) as one dict per iteration and active lane."""
+    active = np.asarray(metrics["active"])
+    lines = []
+    for i in range(active.shape[1]):
+        for lane, label in enumerate(lanes):
+            if not active[lane, i]:
+                continue
+            line = {"iteration": start + i + 1, **label}
+            line.update({k: _json_value(v[lane, i]) for k, v in sorted(metrics.items()) if k != "active"})
+            lines.append(line)
+    return lines
+
+
+def _progress(enabled: bool, label: str):
+    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                               TimeRemainingColumn)
+
+    return Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("train steps"),
+                    TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"),
+                    TimeRemainingColumn(), disable=not enabled, transient=False)
+
+
+def progress_of(state: TrainState) -> dict[str, list[int]]:
+    """Per-lane step counters of a state (host ints)."""
+    runner = jax.device_get(state.runner)
+    return {name: [int(v) for v in np.asarray(getattr(runner, name)).reshape(-1)] for name in
+            ("train_steps", "score_steps", "train_iterations")}
+
+
+def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run_info: dict | None = None,
+             on_chunk: Callable[[TrainState, int, bool], None] | None = None, progress: bool = True,
+             stop_after_chunks: int | None = None, label: str = "train",
+             extra_logs: Sequence[str] = ()) -> tuple[TrainState, bool]:
+    """Run (or resume) `program` in `run_dir` until every lane has trained `num_iterations`
+    iterations. Returns (final state with a lane axis, finished).
+
+    on_chunk(state, iterations_run, finished) runs before the first chunk of a fresh run
+    (iterations_run 0) and after every chunk, before its checkpoint is written. `stop_after_chunks` stops after that many chunks of
+    this call (a run split in parts; the state is checkpointed). `extra_logs`: other JSONL files
+    of the run folder (eval.jsonl) that a resume truncates to the checkpoint as well."""
+    config = program.config
+    run_dir = Path(run_dir)
+    run_info = {**(run_info or {}), "lanes": program.lanes}
+    initial = program.initial_state()
+    existing = checkpoint.latest_iteration(run_dir)
+    if resume:
+        if existing is None:
+            raise UserError(f"nothing to resume in {run_dir}: it holds no checkpoint")
+        stored, stored_info = checkpoint.load_config(run_dir)
+        if stored != config:
+            changed = sorted(k for k, v in config.to_dict().items() if stored.to_dict().get(k) != v)
+            raise UserError(f"cannot resume {run_dir}: its PPO config differs in {', '.join(changed)}")
+        if stored_info.get("lanes") != program.lanes:
+            raise UserError(f"cannot resume {run_dir}: it was run with lanes {stored_info.get('lanes')}")
+        state, done = checkpoint.restore_state(run_dir, checkpoint.abstract_of(initial))
+        for name in (METRICS_FILE, *extra_logs):
+            truncate_jsonl(run_dir / name, done)
+    else:
+        if existing is not None:
+            raise UserError(f"{run_dir} already holds a run (checkpoint {existing}); use --resume or another folder")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        for name in (METRICS_FILE, *extra_logs):
+            (run_dir / name).write_text("")
+        state, done = initial, 0
+        if on_chunk is not None:
+            on_chunk(state, 0, False)
+
+    lanes = len(program.lanes)
+    run_chunk = chunk_function(program, lane_devices(lanes))
+    budget = config.num_iterations * config.batch_size * lanes
+    finished = min(progress_of(state)["train_iterations"]) >= config.num_iterations
+    chunks_run = 0
+    with _progress(progress, label) as bar, open(run_dir / METRICS_FILE, "a") as log:
+        trained = sum(progress_of(state)["train_steps"])
+        task = bar.add_task(label, total=budget, completed=trained, rate="")
+        while not finished and (stop_after_chunks is None or chunks_run < stop_after_chunks):
+            started = time.perf_counter()
+            state, metrics = run_chunk(state, jnp.asarray(done, jnp.int32))
+            host = jax.device_get(metrics)
+            elapsed = time.perf_counter() - started
+            for line in metric_lines(host, program.lanes, done):
+                log.write(json.dumps(line) + "\n")
+            log.flush()
+            done += config.iterations_per_chunk
+            chunks_run += 1
+            counters = progress_of(state)
+            finished = min(counters["train_iterations"]) >= config.num_iterations
+            now_trained = sum(counters["train_steps"])
+            bar.update(task, completed=now_trained,
+                       rate=f"{(now_trained - trained) / elapsed:,.0f} steps/s (x{lanes} lanes), "
+                            f"{sum(counters['score_steps']):,} scoring")
+            trained = now_trained
+            # The hook's lines come before the checkpoint: a kill in between drops them on resume
+            # (they are past the previous checkpoint) and the resumed run writes them again.
+            if on_chunk is not None:
+                on_chunk(state, done, finished)
+            checkpoint.save_checkpoint(run_dir, done, state, config,
+                                       {**run_info, "train_steps": counters["train_steps"],
+                                        "score_steps": counters["score_steps"], "finished": finished})
+    return state, finished

@@ -1,0 +1,333 @@
+"""Figures of training and fine-tuning runs (matplotlib, Agg backend), read from their folders.
+
+    figures = make_plots(["runs/dr", "runs/v-sfl"], "plots/")
+
+* `zero_shot_curves.png` (thesis Figure 5.3): success rate vs training agent-steps, one panel
+  per test set, one line per training run (its mean over seeds), shaded +- one standard error
+  over seeds. Seeds are interpolated onto a common step grid first (under PLR⊥ / ACCEL the seeds
+  of one evaluation have spent different numbers of training steps).
+* `zero_shot_box.png` (Figure 5.4): per test set, a box per run of the per-level success rates
+  at the final evaluation (each level's rate averaged over seeds).
+* `finetune_multi.png` (Figure 5.7): multi-task fine-tuning, success on the fine-tuning levels
+  vs fine-tuning steps, one line per run (+- s.e. over seeds), plus one panel per source set.
+* `finetune_critic_swap.png` (Figure 5.8): the same for runs with a swapped critic, next to the
+  runs from the same sources without one.
+* `finetune_single.png` (Figure 5.6): single-task fine-tuning, one panel per level, one line per
+  run (mean over seeds).
+* `summary.md` / `summary.json`: the final success per set and run (mean +- s.e. over seeds).
+
+Metrics that are NaN or missing (null in the JSONL) are skipped.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from vsfl.errors import UserError
+from vsfl.experiments.evaluate import EVAL_FILE
+from vsfl.experiments.loop import RUN_FILE
+
+
+@dataclasses.dataclass
+class RunData:
+    """One run folder: its run.json, its label and its eval lines."""
+
+    path: Path
+    info: dict
+    label: str
+    evals: list[dict]
+
+    @property
+    def kind(self) -> str:
+        return self.info.get("kind", "train")
+
+
+def _label(info: dict) -> str:
+    if info.get("kind") == "finetune":
+        base = info.get("source_method") or ("scratch" if info.get("source") == "scratch" else "checkpoint")
+        if info.get("critic_from"):
+            base += f" + {info.get('critic_method') or 'other'} critic"
+        return base
+    return str(info.get("method", "run"))
+
+
+def read_run(path: str | Path) -> RunData:
+    """A run folder's data. Raises `UserError` when it is not a run folder or has no eval lines."""
+    path = Path(path)
+    if not (path / RUN_FILE).is_file():
+        raise UserError(f"{path}: not a run folder (no {RUN_FILE})")
+    try:
+        info = json.loads((path / RUN_FILE).read_text())
+    except json.JSONDecodeError as exc:
+        raise UserError(f"{path / RUN_FILE}: not JSON ({exc.msg})") from None
+    evals = []
+    if (path / EVAL_FILE).is_file():
+        for line in (path / EVAL_FILE).read_text().splitlines():
+            try:
+                evals.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue  # a line cut by a kill
+    if not evals:
+        raise UserError(f"{path}: no evaluations yet ({EVAL_FILE} is empty or missing)")
+    return RunData(path=path, info=info, label=_label(info), evals=evals)
+
+
+def read_runs(paths: Sequence[str | Path], labels: Sequence[str] | None = None) -> list[RunData]:
+    """Every run, labelled (given labels, else method; repeated labels get the folder name)."""
+    runs = [read_run(p) for p in paths]
+    if labels:
+        if len(labels) != len(runs):
+            raise UserError(f"{len(labels)} labels for {len(runs)} runs")
+        for run, label in zip(runs, labels):
+            run.label = label
+    counts: dict[tuple[str, str], int] = {}
+    for run in runs:
+        counts[run.kind, run.label] = counts.get((run.kind, run.label), 0) + 1
+    for run in runs:
+        if counts[run.kind, run.label] > 1:
+            run.label = f"{run.label} ({run.path.name})"
+    return runs
+
+
+def _finite(x) -> bool:
+    return x is not None and isinstance(x, (int, float)) and math.isfinite(x)
+
+
+def set_names(run: RunData, exclude: Sequence[str] = ()) -> list[str]:
+    """The eval set names of a run, in first-seen order."""
+    names: dict[str, None] = {}
+    for line in run.evals:
+        for key in line:
+            if key.startswith("eval/") and key.endswith("/success"):
+                name = key[len("eval/"):-len("/success")]
+                if name not in exclude:
+                    names[name] = None
+    return list(names)
+
+
+def lane_key(line: dict) -> tuple:
+    return tuple(sorted((k, v) for k, v in line.items() if k in ("seed", "level")))
+
+
+def lane_curves(run: RunData, set_name: str, where=None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per lane: (train steps, success) of `eval/<set>/success`, sorted by step, NaN skipped.
+    `where(line) -> bool` selects lanes (e.g. one level of a single-task run)."""
+    key = f"eval/{set_name}/success"
+    lanes: dict[tuple, list[tuple[float, float]]] = {}
+    for line in run.evals:
+        if where is not None and not where(line):
+            continue
+        if _finite(line.get(key)) and _finite(line.get("train_steps")):
+            lanes.setdefault(lane_key(line), []).append((float(line["train_steps"]), float(line[key])))
+    curves = []
+    for points in lanes.values():
+        points = sorted(dict(points).items())  # one value per step (the last written)
+        curves.append((np.array([p[0] for p in points]), np.array([p[1] for p in points])))
+    return curves
+
+
+def mean_and_se(curves: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(grid, mean, standard error) over lanes of curves interpolated onto the union of their
+    steps within the range every lane covers (s.e. 0 with one lane)."""
+    curves = [c for c in curves if len(c[0])]
+    if not curves:
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    end = min(c[0][-1] for c in curves)
+    grid = np.unique(np.concatenate([c[0][c[0] <= end] for c in curves]))
+    values = np.stack([np.interp(grid, x, y) for x, y in curves])
+    mean = values.mean(axis=0)
+    se = values.std(axis=0, ddof=1) / math.sqrt(len(curves)) if len(curves) > 1 else np.zeros_like(mean)
+    return grid, mean, se
+
+
+def final_levels(run: RunData, set_name: str) -> np.ndarray:
+    """Per-level success at each lane's last evaluation, averaged over lanes (NaN skipped)."""
+    key = f"eval/{set_name}/levels"
+    last: dict[tuple, dict] = {}
+    for line in run.evals:
+        if isinstance(line.get(key), list):
+            lane = lane_key(line)
+            if lane not in last or line["iteration"] >= last[lane]["iteration"]:
+                last[lane] = line
+    if not last:
+        return np.zeros(0)
+    rows = np.array([[np.nan if v is None else v for v in line[key]] for line in last.values()], dtype=float)
+    return np.nanmean(rows, axis=0)
+
+
+def final_summary(run: RunData, set_name: str) -> dict:
+    """Final success of a set: mean over lanes, s.e., lanes, mean train steps."""
+    key = f"eval/{set_name}/success"
+    last: dict[tuple, dict] = {}
+    for line in run.evals:
+        if _finite(line.get(key)):
+            lane = lane_key(line)
+            if lane not in last or line["iteration"] >= last[lane]["iteration"]:
+                last[lane] = line
+    values = np.array([line[key] for line in last.values()], dtype=float)
+    steps = np.array([line.get("train_steps", 0) for line in last.values()], dtype=float)
+    if not len(values):
+        return {"mean": None, "se": None, "lanes": 0, "train_steps": None}
+    se = float(values.std(ddof=1) / math.sqrt(len(values))) if len(values) > 1 else 0.0
+    return {"mean": float(values.mean()), "se": se, "lanes": len(values), "train_steps": float(steps.mean())}
+
+
+# ------------------------------------------------------------------------------ figures
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _panels(count: int, width: float = 4.2, height: float = 3.4):
+    plt = _pyplot()
+    columns = min(count, 3)
+    rows = -(-count // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(width * columns, height * rows), squeeze=False)
+    for ax in axes.flat[count:]:
+        ax.set_visible(False)
+    return plt, fig, list(axes.flat[:count])
+
+
+def _curve_panel(ax, runs: list[RunData], set_name: str, title: str, where=None) -> None:
+    for index, run in enumerate(runs):
+        grid, mean, se = mean_and_se(lane_curves(run, set_name, where))
+        if not len(grid):
+            continue
+        color = f"C{index % 10}"
+        ax.plot(grid, mean, color=color, label=run.label, marker="." if len(grid) < 12 else None)
+        ax.fill_between(grid, np.clip(mean - se, 0, 1), np.clip(mean + se, 0, 1), color=color, alpha=0.2)
+    ax.set_title(title)
+    ax.set_xlabel("training steps")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+
+
+def _save(plt, fig, path: Path, legend_ax=None) -> Path:
+    if legend_ax is not None:
+        handles, labels = legend_ax.get_legend_handles_labels()
+        if handles:
+            fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4), frameon=False,
+                       bbox_to_anchor=(0.5, 0.0))
+            fig.tight_layout(rect=(0, 0.06 + 0.04 * ((len(labels) - 1) // 4), 1, 1))
+        else:
+            fig.tight_layout()
+    else:
+        fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_zero_shot_curves(runs: list[RunData], path: Path) -> Path:
+    """Figure 5.3 (see the module docstring)."""
+    names = list(dict.fromkeys(n for run in runs for n in set_names(run)))
+    plt, fig, axes = _panels(len(names))
+    for ax, name in zip(axes, names):
+        _curve_panel(ax, runs, name, name)
+    fig.suptitle("zero-shot success (mean ± s.e. over seeds)")
+    return _save(plt, fig, path, axes[0])
+
+
+def plot_zero_shot_box(runs: list[RunData], path: Path) -> Path:
+    """Figure 5.4 (see the module docstring)."""
+    names = list(dict.fromkeys(n for run in runs for n in set_names(run)))
+    plt, fig, axes = _panels(len(names), width=max(4.2, 0.7 * len(runs) + 1.5))
+    for ax, name in zip(axes, names):
+        data = [final_levels(run, name) for run in runs]
+        kept = [(run.label, d[np.isfinite(d)]) for run, d in zip(runs, data) if len(d)]
+        if kept:
+            ax.boxplot([d for _, d in kept], tick_labels=[label for label, _ in kept])
+            ax.tick_params(axis="x", rotation=45)
+        ax.set_title(f"{name} (final, per level)")
+        ax.set_ylabel("success rate")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3, axis="y")
+    return _save(plt, fig, path)
+
+
+def plot_finetune_multi(runs: list[RunData], path: Path, title: str) -> Path:
+    """Figures 5.7 / 5.8 (see the module docstring)."""
+    parts = list(dict.fromkeys(n for run in runs for n in set_names(run, exclude=("finetune",))))
+    names = ["finetune"] + parts
+    plt, fig, axes = _panels(len(names))
+    for ax, name in zip(axes, names):
+        _curve_panel(ax, runs, name, "all fine-tuning levels" if name == "finetune" else name)
+    fig.suptitle(title)
+    return _save(plt, fig, path, axes[0])
+
+
+def plot_finetune_single(runs: list[RunData], path: Path) -> Path:
+    """Figure 5.6 (see the module docstring)."""
+    levels = list(dict.fromkeys(line["level"] for run in runs for line in run.evals if "level" in line))
+    plt, fig, axes = _panels(len(levels), width=3.6, height=3.0)
+    for ax, level in zip(axes, levels):
+        _curve_panel(ax, runs, "finetune", level, where=lambda line, level=level: line.get("level") == level)
+    fig.suptitle("single-task fine-tuning (mean ± s.e. over seeds)")
+    return _save(plt, fig, path, axes[0])
+
+
+def summary_rows(runs: list[RunData]) -> tuple[list[str], list[dict]]:
+    """(set names, one row per run: label, kind, folder, per set the final summary)."""
+    names = list(dict.fromkeys(n for run in runs for n in set_names(run)))
+    rows = []
+    for run in runs:
+        rows.append({"label": run.label, "kind": run.kind, "path": str(run.path),
+                     "sets": {name: final_summary(run, name) for name in set_names(run)}})
+    return names, rows
+
+
+def summary_markdown(runs: list[RunData]) -> str:
+    """A markdown table of final success per set (rows: runs; mean ± s.e. over seeds, %)."""
+    names, rows = summary_rows(runs)
+    header = "| run | kind | " + " | ".join(names) + " |"
+    lines = [header, "|---|---|" + "---:|" * len(names)]
+    for row in rows:
+        cells = []
+        for name in names:
+            s = row["sets"].get(name)
+            cells.append("" if not s or s["mean"] is None else f"{100 * s['mean']:.1f} ± {100 * s['se']:.1f}")
+        lines.append(f"| {row['label']} | {row['kind']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def make_plots(paths: Sequence[str | Path], out_dir: str | Path, labels: Sequence[str] | None = None) -> list[Path]:
+    """Every figure the runs allow (see the module docstring) in `out_dir`. Returns the files."""
+    if not paths:
+        raise UserError("give at least one run folder")
+    runs = read_runs(paths, labels)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    train = [r for r in runs if r.kind == "train"]
+    multi = [r for r in runs if r.kind == "finetune" and r.info.get("mode") == "multi"]
+    single = [r for r in runs if r.kind == "finetune" and r.info.get("mode") == "single"]
+    if train:
+        written.append(plot_zero_shot_curves(train, out / "zero_shot_curves.png"))
+        written.append(plot_zero_shot_box(train, out / "zero_shot_box.png"))
+    if multi:
+        written.append(plot_finetune_multi(multi, out / "finetune_multi.png",
+                                           "multi-task fine-tuning (mean ± s.e. over seeds)"))
+        swapped = [r for r in multi if r.info.get("critic_from")]
+        if swapped:
+            sources = {r.info.get("source") for r in swapped}
+            related = [r for r in multi if r in swapped or r.info.get("source") in sources]
+            written.append(plot_finetune_multi(related, out / "finetune_critic_swap.png",
+                                               "fine-tuning with a swapped critic"))
+    if single:
+        written.append(plot_finetune_single(single, out / "finetune_single.png"))
+    (out / "summary.md").write_text(summary_markdown(runs))
+    names, rows = summary_rows(runs)
+    (out / "summary.json").write_text(json.dumps({"sets": names, "runs": rows}, indent=1) + "\n")
+    written.extend([out / "summary.md", out / "summary.json"])
+    return written

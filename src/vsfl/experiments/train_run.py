@@ -1,0 +1,239 @@
+"""`vsfl train`: one curriculum method, several seeds vmapped, until the training-step budget is
+spent, with zero-shot evaluation every K iterations.
+
+A run folder holds
+
+* `run.json`: what the run is: kind "train", method, preset, seeds, the resolved PPO and
+  curriculum configs, the training pool (path, content hash, size, levels left out), the
+  evaluation settings and test sets, the vsfl version;
+* `pool.json` (V- methods): a snapshot of the pool levels used (the pool file may grow; a
+  resume reads the snapshot);
+* `metrics.jsonl`: one line per iteration and seed (`losses/`, `charts/`, `curriculum/`;
+  "iteration" counts all iterations, `charts/train_steps` the training agent-steps and
+  `charts/score_steps` the steps spent only on scoring levels, apart);
+* `eval.jsonl`: zero-shot evaluations, one line per evaluation and seed (`eval/<set>/success`,
+  `eval/<set>/levels`, with the seed's train and score steps);
+* `checkpoints/<iteration>/` (`vsfl.ppo.checkpoint`, the two latest).
+
+`--steps N` is N training agent-steps per seed for every method (`PPOConfig.total_timesteps`,
+rounded down to whole iterations): PLR⊥ / ACCEL run about twice as many iterations as DR to
+spend it, since their new-level iterations only score.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from vsfl import __version__
+from vsfl.curriculum.registry import METHODS, POOL_METHODS, make_curriculum
+from vsfl.curriculum.types import Callbacks
+from vsfl.errors import UserError
+from vsfl.experiments import evaluate as ev
+from vsfl.experiments.loop import RUN_FILE, Program, progress_of, run_loop
+from vsfl.experiments.presets import budget_config, get_preset
+from vsfl.experiments.testsets import LevelSet, default_pool_path, evaluation_sets, load_level_set, read_levels, \
+    write_levels
+from vsfl.ppo import checkpoint
+from vsfl.ppo.config import PPOConfig
+from vsfl.ppo.networks import make_networks
+from vsfl.ppo.runner import init_runner
+from vsfl.ppo.scoring import make_estimate_success, make_rollout_and_score
+from vsfl.ppo.train import TrainState
+
+POOL_SNAPSHOT = "pool.json"
+
+
+@dataclasses.dataclass
+class TrainSpec:
+    """Everything that defines a training run (what run.json records)."""
+
+    method: str
+    preset: str
+    seeds: list[int]
+    ppo: PPOConfig
+    curriculum: Any
+    pool: dict | None
+    eval_suites: list[str] | None
+    eval_levels: list[str]
+    eval_episodes: int
+    eval_every: int
+    eval_greedy: bool = False
+
+    def to_json(self) -> dict:
+        return {"kind": "train", "method": self.method, "preset": self.preset, "seeds": self.seeds,
+                "ppo": self.ppo.to_dict(), "curriculum": {"type": type(self.curriculum).__name__,
+                                                          **dataclasses.asdict(self.curriculum)},
+                "pool": self.pool, "steps": self.ppo.total_timesteps,
+                "eval": {"suites": self.eval_suites, "levels": self.eval_levels, "episodes": self.eval_episodes,
+                         "every": self.eval_every, "greedy": self.eval_greedy},
+                "vsfl_version": __version__}
+
+
+def resolve_spec(method: str | None, preset: str = "cpu", steps: int | None = None, seeds: int = 1,
+                 pool: str | None = None, lr: float | None = None, eval_every: int | None = None,
+                 eval_suites: list[str] | None = None, eval_levels: list[str] | None = None,
+                 eval_episodes: int | None = None, eval_greedy: bool = False) -> tuple[TrainSpec, LevelSet | None]:
+    """A `TrainSpec` from command-line values, and the training pool (V- methods). Raises
+    `UserError` for an unknown method or preset, a pool given to a non-V method, a missing or
+    empty pool, or bad sizes."""
+    if method is None:
+        raise UserError(f"--method is required: one of {', '.join(METHODS)}")
+    if method not in METHODS:
+        raise UserError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
+    chosen = get_preset(preset)
+    if seeds < 1:
+        raise UserError(f"--seeds must be at least 1, got {seeds}")
+    if lr is not None and lr <= 0:
+        raise UserError(f"--lr must be positive, got {lr}")
+    config = budget_config(chosen.ppo_config(learning_rate=lr), chosen.steps if steps is None else steps)
+    every = chosen.eval_every if eval_every is None else eval_every
+    if every < 0:
+        raise UserError(f"--eval-every must be >= 0 iterations, got {every}")
+    episodes = chosen.eval_episodes if eval_episodes is None else eval_episodes
+    if episodes < 1:
+        raise UserError(f"--eval-episodes must be at least 1, got {episodes}")
+    pool_set, pool_info = None, None
+    if method in POOL_METHODS:
+        pool_set = load_level_set(str(default_pool_path()) if pool is None else pool)
+        pool_info = {"path": str(default_pool_path() if pool is None else pool), "hash": pool_set.content_hash(),
+                     "size": pool_set.size, "left_out": pool_set.notes}
+    elif pool is not None:
+        raise UserError(f"--pool is for the pool methods ({', '.join(POOL_METHODS)}), not {method}")
+    spec = TrainSpec(method=method, preset=preset, seeds=list(range(seeds)), ppo=config,
+                     curriculum=chosen.curriculum_config(method), pool=pool_info, eval_suites=eval_suites,
+                     eval_levels=list(eval_levels or []), eval_episodes=episodes, eval_every=every,
+                     eval_greedy=eval_greedy)
+    return spec, pool_set
+
+
+def spec_from_json(data: dict) -> TrainSpec:
+    """The `TrainSpec` recorded in a run.json."""
+    from vsfl.curriculum.registry import CONFIG_TYPES
+
+    curriculum = dict(data["curriculum"])
+    curriculum.pop("type", None)
+    e = data["eval"]
+    return TrainSpec(method=data["method"], preset=data["preset"], seeds=list(data["seeds"]),
+                     ppo=PPOConfig.from_dict(data["ppo"]), curriculum=CONFIG_TYPES[data["method"]](**curriculum),
+                     pool=data["pool"], eval_suites=e["suites"], eval_levels=e["levels"], eval_episodes=e["episodes"],
+                     eval_every=e["every"], eval_greedy=e.get("greedy", False))
+
+
+def make_program(spec: TrainSpec, pool: LevelSet | None) -> Program:
+    """The loop program of a training run: PPO driven by the method's curriculum, the PPO
+    iteration index passed unbatched to `Curriculum.step`."""
+    config = spec.ppo
+    networks = make_networks(config)
+    env_params = config.env_params()
+    rollout_and_score = make_rollout_and_score(config, env_params, networks)
+    estimate_success = make_estimate_success(config, env_params, networks)
+    callbacks = Callbacks(rollout_and_score=rollout_and_score, estimate_success=estimate_success,
+                          num_envs=config.num_envs)
+    curriculum = make_curriculum(spec.method, spec.curriculum, pool=None if pool is None else pool.arrays)
+
+    def init(key):
+        params_key, curriculum_key, run_key = jax.random.split(key, 3)
+        return TrainState(runner=init_runner(config, networks, params_key),
+                          curriculum_state=curriculum.init(curriculum_key), key=run_key)
+
+    def initial_state():
+        return jax.jit(jax.vmap(init))(jnp.stack([jax.random.PRNGKey(s) for s in spec.seeds]))
+
+    def step(state: TrainState, index):
+        key, iteration_key = jax.random.split(state.key)
+        curriculum_state, runner, metrics = curriculum.step(state.curriculum_state, state.runner, iteration_key,
+                                                            callbacks, iteration=index)
+        return TrainState(runner=runner, curriculum_state=curriculum_state, key=key), metrics
+
+    return Program(config=config, lanes=[{"seed": s} for s in spec.seeds], initial_state=initial_state, step=step)
+
+
+class EvalHook:
+    """`on_chunk` hook: evaluate every lane on the test sets before training, every `every`
+    iterations (at the first chunk boundary at or after each multiple) and when the run ends;
+    append the lines to run_dir/eval.jsonl and print a one-line summary."""
+
+    def __init__(self, run_dir: Path, networks, env_params, sets: list[LevelSet], lanes: list[dict], episodes: int,
+                 every: int, greedy: bool = False, console=None, seed: int = 0):
+        self.path = Path(run_dir) / ev.EVAL_FILE
+        self.evaluator = ev.Evaluator(networks, env_params, sets, episodes=episodes, greedy=greedy)
+        self.lanes, self.every, self.console, self.seed = lanes, every, console, seed
+        self.last = 0
+        """The iteration of the last evaluation (a resumed run sets it to its checkpoint's)."""
+
+    def due(self, iteration: int, finished: bool) -> bool:
+        if iteration == 0 or finished:
+            return True
+        return self.every > 0 and iteration // self.every > self.last // self.every
+
+    def __call__(self, state: TrainState, iteration: int, finished: bool) -> None:
+        if not self.due(iteration, finished):
+            return
+        self.last = iteration
+        success = self.evaluator(state.runner.params, jax.random.fold_in(jax.random.PRNGKey(self.seed), iteration))
+        progress = progress_of(state)
+        lines = ev.eval_lines(iteration, self.lanes, success, {k: progress[k] for k in ("train_steps", "score_steps")},
+                              self.evaluator.episodes, self.evaluator.greedy)
+        with open(self.path, "a") as f:
+            f.writelines(json.dumps(line) + "\n" for line in lines)
+        if self.console is not None:
+            summary = ev.summarise(success)
+            parts = [f"{name} {100 * s['mean']:.1f}%" for name, s in summary.items()]
+            steps = sum(progress["train_steps"]) // max(len(self.lanes), 1)
+            self.console.print(f"eval @ iteration {iteration} ({steps:,} train steps/seed): " + ", ".join(parts))
+
+
+def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume: bool = False,
+          progress: bool = True, stop_after_chunks: int | None = None, console=None) -> tuple[TrainState, bool]:
+    """Run or resume the training run `spec` in `run_dir` (see the module docstring). Returns
+    the final state (lane axis) and whether the budget is spent."""
+    run_dir = Path(run_dir)
+    sets, notes = evaluation_sets(spec.eval_suites, spec.eval_levels)
+    info = spec.to_json()
+    info["eval"]["sets"] = {s.name: s.size for s in sets}
+    info["eval"]["notes"] = notes
+    if console is not None:
+        for note in notes + (pool.notes if pool is not None else []):
+            console.print(f"note: {note}")
+    program = make_program(spec, pool)
+    hook = EvalHook(run_dir, make_networks(spec.ppo), spec.ppo.env_params(), sets, program.lanes,
+                    spec.eval_episodes, spec.eval_every, spec.eval_greedy, console)
+    if resume:
+        hook.last = checkpoint.latest_iteration(run_dir) or 0
+    else:
+        if checkpoint.latest_iteration(run_dir) is not None:
+            raise UserError(f"{run_dir} already holds a run; use --resume or another folder")
+        if run_dir.exists() and any(run_dir.iterdir()):
+            raise UserError(f"{run_dir} is not empty; choose another folder (or --resume a run there)")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / RUN_FILE).write_text(json.dumps(info, indent=1) + "\n")
+        if pool is not None:
+            write_levels(run_dir / POOL_SNAPSHOT, pool)
+    return run_loop(program, run_dir, resume=resume, run_info=_run_info(spec), on_chunk=hook, progress=progress,
+                    stop_after_chunks=stop_after_chunks, extra_logs=(ev.EVAL_FILE,))
+
+
+def _run_info(spec: TrainSpec) -> dict:
+    return {"kind": "train", "method": spec.method, "preset": spec.preset, "seeds": spec.seeds,
+            "num_seeds": len(spec.seeds), "pool": spec.pool}
+
+
+def load_run(run_dir: str | Path) -> tuple[TrainSpec, LevelSet | None]:
+    """The spec and pool of an existing training run (for --resume). Raises `UserError` when the
+    folder holds no run."""
+    run_dir = Path(run_dir)
+    path = run_dir / RUN_FILE
+    if not path.is_file():
+        raise UserError(f"nothing to resume in {run_dir}: no {RUN_FILE} (not a training run folder)")
+    data = json.loads(path.read_text())
+    if data.get("kind") != "train":
+        raise UserError(f"{run_dir} is a {data.get('kind')} run, not a training run")
+    spec = spec_from_json(data)
+    pool = read_levels(run_dir / POOL_SNAPSHOT) if spec.pool is not None else None
+    return spec, pool
