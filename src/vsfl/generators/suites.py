@@ -246,15 +246,54 @@ def regenerate_procedural(directory: Path | None = None, count: int = PROCEDURAL
     return paths
 
 
+VLM_SUITE_DESCRIPTIONS = {
+    "vlm-shift": "VLM-generated Shift (§4.4): the VLM asked to make new levels by shifting the example's blocks",
+    "vlm-rotate": "VLM-generated Rotate (§4.4): the VLM asked to make new levels by rotating the example's blocks",
+}
+
+
+def suite_from_pool(name: str, pool_path: Path, directory: Path | None = None) -> Path:
+    """Freeze the accepted levels of a VLM pool file as suite `name` (levels that the fast
+    backend cannot run are kept: evaluation skips them with a note). `made_by` records the
+    generation settings from the pool's records and the command that regenerates the pool."""
+    from vsfl.generators.vlm.pool import iter_records
+
+    records = [r for r in iter_records(pool_path) if r.get("status") == "accepted" and r.get("level")]
+    if not records:
+        raise UserError(f"{pool_path}: no accepted levels to freeze")
+    first = records[0]
+    variant = first.get("variant")
+    seed_hint = {"vlm-shift": 11, "vlm-rotate": 12}.get(name, 0)
+    made_by = {
+        "command": (f"vsfl generate --generator vlm --template {variant} -n {len(records)} --seed {seed_hint} "
+                    f"--servers 2 -o src/vsfl/data/pools/{name}.jsonl && python -m vsfl.generators.suites "
+                    f"--from-pool {name} src/vsfl/data/pools/{name}.jsonl"),
+        "pool": str(Path(pool_path).name),
+        **{k: first.get(k) for k in ("generator", "variant", "model", "structured", "temperature", "max_tokens",
+                                     "example_name", "example_hash", "sampling", "constraints")},
+        "images_sent": sum(int(r.get("images_sent") or 0) for r in records),
+    }
+    entries = [{"name": f"{name}-{i:03d}", "level": Level.from_dict(r["level"]), "pool_attempt": r.get("attempt")}
+               for i, r in enumerate(records)]
+    return write_suite(name, VLM_SUITE_DESCRIPTIONS.get(name, f"levels of pool {pool_path}"), made_by, entries,
+                       directory)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m vsfl.generators.suites --regenerate procedural|handmade|all [--out-dir DIR]``."""
+    """``python -m vsfl.generators.suites --regenerate procedural|handmade|all [--out-dir DIR]`` or
+    ``--from-pool NAME POOL.jsonl`` (freeze a VLM pool as a suite)."""
     parser = argparse.ArgumentParser(prog="python -m vsfl.generators.suites", description=__doc__.splitlines()[0])
-    parser.add_argument("--regenerate", choices=["procedural", "handmade", "all"], required=True)
+    group = parser.add_mutually_exclusive_group(required=True)
+    group.add_argument("--regenerate", choices=["procedural", "handmade", "all"])
+    group.add_argument("--from-pool", nargs=2, metavar=("NAME", "POOL"), help="freeze a VLM pool file as suite NAME")
     parser.add_argument("--out-dir", type=Path, default=None, help="write here instead of the package folder")
     parser.add_argument("--count", type=int, default=PROCEDURAL_COUNT, help="levels per procedural suite")
     args = parser.parse_args(argv)
     try:
         paths = []
+        if args.from_pool:
+            name, pool = args.from_pool
+            paths.append(suite_from_pool(name, Path(pool), args.out_dir))
         if args.regenerate in ("procedural", "all"):
             paths += regenerate_procedural(args.out_dir, args.count)
         if args.regenerate in ("handmade", "all"):
