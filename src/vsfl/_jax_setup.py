@@ -1,19 +1,20 @@
 """XLA:CPU settings vsfl needs, applied before JAX starts its backend.
 
-1. Expose every CPU core to JAX as its own device.
+1. Expose every CPU core to JAX as its own device. XLA:CPU runs one program on about one core;
+   several host devices, each running a shard of a batch under `jax.pmap`, use them all
+   (measured on the 2-core CI machine: ~2x for the simulator). Set through
+   ``XLA_FLAGS=--xla_force_host_platform_device_count=N`` unless the user already set that flag
+   or ``VSFL_CPU_DEVICES`` (an integer; 1 turns this off). Plain `jax.jit` code still runs on
+   the first device.
 
-XLA:CPU runs one program on about one core; several host devices, each running a shard of a
-batch under `jax.pmap`, use them all (measured on the 2-core CI machine: ~2x for the
-simulator). vsfl therefore asks for one CPU device per core through
-``XLA_FLAGS=--xla_force_host_platform_device_count=N`` unless the user already set that flag
-or ``VSFL_CPU_DEVICES`` (an integer; 1 turns this off). Plain `jax.jit` code still runs on the
-first device, so nothing else changes. It only takes effect if JAX has not yet initialised its
-backend when vsfl is imported.
+2. XLA:CPU's concurrency-optimised thunk scheduler is turned OFF by default: with it, the jitted
+   training chunk vmapped over 2 seeds deadlocked in 3 of 4 runs on the 2-core machine (every
+   XLA worker parked on a condition variable, the host waiting forever); without it, 6 of 6
+   finished. It makes the batched simulator ~25% faster, so the commands that only simulate
+   (`vsfl bench sim`, `vsfl simulate`, ...) turn it back on with `allow_concurrent_scheduler()`
+   before they compute anything. A user's own XLA_FLAGS setting always wins.
 
-2. Turn off XLA:CPU's concurrency-optimised thunk scheduler (unless XLA_FLAGS already choose):
-with it, the jitted training chunk vmapped over 2 seeds deadlocked in 3 of 4 runs on the 2-core
-machine (every XLA worker parked on a condition variable, the host waiting forever); without it,
-6 of 6 finished.
+Both only take effect if JAX has not yet initialised its backend.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import os
 
 _DEVICES_FLAG = "--xla_force_host_platform_device_count"
 _SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
+_user_chose_scheduler = _SCHEDULER_FLAG in os.environ.get("XLA_FLAGS", "")
 
 
 def configure_cpu_devices() -> None:
@@ -33,3 +35,12 @@ def configure_cpu_devices() -> None:
     if _SCHEDULER_FLAG not in flags:
         flags = f"{flags} {_SCHEDULER_FLAG}=false"
     os.environ["XLA_FLAGS"] = flags.strip()
+
+
+def allow_concurrent_scheduler() -> None:
+    """Re-enable XLA:CPU's concurrency-optimised scheduler for a simulation-only process
+    (unless the user chose a setting). Call before the first JAX computation."""
+    if _user_chose_scheduler:
+        return
+    flags = os.environ.get("XLA_FLAGS", "").replace(f"{_SCHEDULER_FLAG}=false", f"{_SCHEDULER_FLAG}=true")
+    os.environ["XLA_FLAGS"] = flags

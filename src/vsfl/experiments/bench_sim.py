@@ -237,7 +237,9 @@ def bench_iphyre(seconds: float, seed: int = 0) -> Measurement:
 
 
 def machine_description() -> str:
-    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {jax.local_device_count()} JAX {jax.default_backend()} device(s), jax {jax.__version__}"
+    scheduler = "on" if "concurrency_optimized_scheduler=true" in os.environ.get("XLA_FLAGS", "") else "off"
+    return (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {jax.local_device_count()} JAX "
+            f"{jax.default_backend()} device(s), jax {jax.__version__}, XLA:CPU concurrency scheduler {scheduler}")
 
 
 def run_bench_sim(batches=(1, 256, 4096, 16384), repeats: int = 5, reference_seconds: float = 5.0,
