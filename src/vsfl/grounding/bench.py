@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import platform
+import time
 
 import jax
 
@@ -33,6 +34,9 @@ class GroundingSpeed:
     outcomes: dict[str, int]
     machine: str
     load_average: tuple[float, float, float]
+    cpu_seconds: float = 0.0
+    """CPU time the process used while grounding (all threads): on a shared machine, the work
+    itself; ``cpu_seconds / cores`` is the wall time it would take with every core to itself."""
 
     @property
     def episodes(self) -> int:
@@ -64,6 +68,10 @@ class GroundingSpeed:
             ),
             "outcomes: " + ", ".join(f"{k} {v / self.episodes:.1%}" for k, v in self.outcomes.items()),
             (
+                f"CPU time used: {self.cpu_seconds:.0f} s (with all {os.cpu_count()} cores to itself: about "
+                f"{self.cpu_seconds / (os.cpu_count() or 1):.0f} s wall for this pool)"
+            ),
+            (
                 f"projected for {TARGET_LEVELS:,} x {TARGET_ROLLOUTS}: {self.projected_target_seconds:.0f} s "
                 f"(target {TARGET_SECONDS:.0f} s: {'met' if self.projected_target_seconds <= TARGET_SECONDS else 'NOT met'})"
             ),
@@ -91,6 +99,7 @@ def bench_grounding(
     """Ground `n_levels` random-generator levels with `rollouts` episodes each and time it."""
     levels = sample_levels("random", seed, n_levels)
     load = os.getloadavg()
+    cpu_start = time.process_time()
     result = random_policy_success(
         levels, rollouts=rollouts, seed=seed, lanes_per_device=lanes_per_device, progress=progress
     )
@@ -104,4 +113,5 @@ def bench_grounding(
         outcomes=result.outcomes,
         machine=machine_description(),
         load_average=load,
+        cpu_seconds=time.process_time() - cpu_start,
     )
