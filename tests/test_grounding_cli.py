@@ -89,25 +89,31 @@ NOT_CLIP = re.compile(r"(?<!not )CLIP")
 
 
 def test_small_run_over_several_pool_forms_and_resume(tmp_path):
-    folder = tmp_path / "handmade-folder"
+    folder = tmp_path / "level-folder"
     folder.mkdir()
     for i, level in enumerate(sample_levels("random", 4, 3)):
         level.save(folder / f"level{i}.json")
+    base = template()  # a fourth level the JAX backend refuses: two balls
+    base.replace(balls=(*base.balls, (400.0, 100.0, 15.0)), eli=(*base.eli, 0), dynamic=(*base.dynamic, 1)).save(
+        folder / "level3.json"
+    )
     jsonl = write_jsonl_pool(tmp_path / "vlm.jsonl", sample_levels("random", 5, 4))
     out = tmp_path / "out"
     args = ("ground", "random:5", folder, jsonl, "--out", out, "--rollouts", "16", "--tsne")
     first = run(*args)
     assert first.returncode == 0, first.stderr
     assert "pixel-pyramid (not CLIP)" in first.stdout
+    assert "level-folder: 1 level(s) skipped by the JAX backend" in first.stdout
     summary = json.loads((out / "summary.json").read_text())
-    assert list(summary["pools"]) == ["random-5", "handmade-folder", "vlm"]
+    assert list(summary["pools"]) == ["random-5", "level-folder", "vlm"]
     assert summary["embedder"] == "pixel-pyramid (not CLIP)" and summary["embedder_is_clip"] is False
     assert summary["rollouts_per_level"] == 16
     for name, entry in summary["pools"].items():
         assert (out / entry["files"]["histogram"]).is_file()
         per_level = json.loads((out / entry["files"]["levels"]).read_text())["levels"]
         assert len(per_level) == entry["sample_complexity"]["levels"]
-        assert all(0 <= row["successes"] <= 16 and row["backend"] == "jax" for row in per_level)
+        played = [row for row in per_level if "skipped" not in row]
+        assert all(0 <= row["successes"] <= 16 and row["backend"] == "jax" for row in played)
         shares = entry["sample_complexity"]["share_zero"] + entry["sample_complexity"]["share_full"]
         assert 0 <= shares <= 1
     for file in ("comparison.json", "comparison.md", "histogram.png", "tsne.png", "tsne.json"):
@@ -116,6 +122,11 @@ def test_small_run_over_several_pool_forms_and_resume(tmp_path):
     assert "pixel-pyramid (not CLIP)" in markdown and "| random-5 |" in markdown
     for text in (markdown, first.stdout, (out / "comparison.json").read_text()):
         assert not NOT_CLIP.search(text), "a non-CLIP number is called CLIP"
+    folder_levels = json.loads((out / "level-folder.levels.json").read_text())["levels"]
+    assert folder_levels[3]["backend"] is None and folder_levels[3]["successes"] is None
+    assert "2 balls" in folder_levels[3]["skipped"]
+    assert summary["pools"]["level-folder"]["sample_complexity"]["levels_played"] == 3
+    assert "| level-folder | 3/4 |" in markdown
     tsne = json.loads((out / "tsne.json").read_text())
     assert {p["set"] for p in tsne["points"]} >= {"random-5", "vlm", "test: procedural-shift"}
 
