@@ -4,7 +4,8 @@
 
 Prints levels x rollouts, seconds (compilation included), episodes/s, decisions/s, the outcome
 mix of the early stopping, and the projected time for the target, 10,000 levels x 500 rollouts
-in at most 10 minutes on the 2-core CPU. The same as ``vsfl bench ground``. With --check N it
+in at most 10 minutes on the 2-core CPU. The same as ``vsfl bench ground`` (both run with XLA:CPU's
+concurrency-optimised scheduler on, as vsfl's simulation-only commands do). With --check N it
 also replays the first N levels as full 15 s rollouts on the training env and reports whether
 the per-level success counts are identical.
 """
@@ -16,6 +17,10 @@ import json
 import os
 
 import numpy as np
+
+from vsfl._jax_setup import allow_concurrent_scheduler
+
+allow_concurrent_scheduler()  # simulation only, as `vsfl bench ground` (see vsfl._jax_setup); before any JAX work
 
 from vsfl.generators import sample_levels
 from vsfl.grounding.bench import bench_grounding

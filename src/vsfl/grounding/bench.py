@@ -87,9 +87,11 @@ class GroundingSpeed:
 
 
 def machine_description() -> str:
+    scheduler = "on" if "concurrency_optimized_scheduler=true" in os.environ.get("XLA_FLAGS", "") else "off"
     return (
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-        f"{jax.local_device_count()} JAX {jax.default_backend()} device(s), jax {jax.__version__}"
+        f"{jax.local_device_count()} JAX {jax.default_backend()} device(s), jax {jax.__version__}, "
+        f"XLA:CPU concurrency scheduler {scheduler}"
     )
 
 
