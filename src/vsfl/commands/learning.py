@@ -55,6 +55,8 @@ def train(
     eval_levels: Annotated[list[str] | None, typer.Option(help="More test levels: a folder or pool file (repeatable).")] = None,
     eval_episodes: Annotated[int | None, typer.Option(help="Episodes per test level (default: the preset's).")] = None,
     lr: Annotated[float | None, typer.Option(help="Adam learning rate (default 2.5e-4, see docs/ppo.md).")] = None,
+    lanes: Annotated[str | None, typer.Option(help="Seeds on one device: vmap (batched) or map (one after another; "
+                                                   "PLR/ACCEL branch for real) [default: vmap].")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
     stop_after_chunks: Annotated[int | None, typer.Option(hidden=True, help="Stop after N chunks (split a run).")] = None,
 ) -> None:
@@ -80,13 +82,14 @@ def train(
 
             _check_same(spec.ppo.total_timesteps, budget_config(spec.ppo, steps).total_timesteps, "--steps", out)
         _check_same(spec.ppo.learning_rate, lr, "--lr", out)
+        _check_same(spec.lane_mode, lanes, "--lanes", out)
         if pool is not None and spec.pool is not None:
             _check_same(spec.pool["path"], pool, "--pool", out)
     else:
         spec, level_pool = train_run.resolve_spec(
             method, preset=preset or "cpu", steps=steps, seeds=1 if seeds is None else seeds, pool=pool, lr=lr,
             eval_every=eval_every, eval_suites=_suites_option(eval_suites), eval_levels=eval_levels,
-            eval_episodes=eval_episodes)
+            eval_episodes=eval_episodes, lane_mode=lanes or "vmap")
     config = spec.ppo
     pool_note = "" if level_pool is None else f", pool {spec.pool['path']} ({level_pool.size} levels, hash {spec.pool['hash']})"
     console.print(f"{'resuming' if resume else 'training'} {spec.method} ({spec.preset} preset): "

@@ -118,7 +118,7 @@ class Evaluator:
         if self.devices > 1:
             self._run = jax.pmap(on_device, in_axes=(None, None, 0, 0))
         else:
-            self._run = jax.jit(lambda p, k, lv, d: on_device(p, k, lv[0], d[0])[None])
+            self._run = jax.jit(lambda p, k, lv, d: on_device(p, k, jax.tree.map(lambda x: x[0], lv), d[0])[None])
 
     def __call__(self, params, key) -> dict[str, np.ndarray]:
         params = jax.device_get(params)  # replicated by pmap; may arrive sharded by the training loop

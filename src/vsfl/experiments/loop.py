@@ -8,7 +8,7 @@ reaches `num_iterations`; and SFL / V-SFL must get the iteration index unbatched
 re-evaluation stays a real `lax.cond` under the vmap over seeds. This loop does both:
 
 * an iteration of lane l is `step(state_l, index)` with the loop index unbatched (vmap
-  in_axes None), then frozen (the state kept as it was) once the lane's budget is spent, so
+  in_axes None; or the lanes run one after another with `lax.map`, `Program.lane_mode`), then frozen (the state kept as it was) once the lane's budget is spent, so
   lanes that finish early wait for the others without training further;
 * chunks of `iterations_per_chunk` iterations (`lax.scan`) run until every lane is done; the
   lanes are sharded over the JAX devices when their number divides evenly, else on one device;
@@ -61,6 +61,10 @@ class Program:
     lanes: list[dict]
     initial_state: Callable[[], TrainState]
     step: Callable[[TrainState, jax.Array], tuple[TrainState, dict]]
+    lane_mode: str = "vmap"
+    """How lanes share a device: "vmap" (one batched program, the default) or "map" (`lax.map`:
+    one lane after another inside the chunk, so every `lax.cond` whose predicate differs between
+    lanes -- PLR⊥'s replay coin, an env reset -- stays a real branch instead of running both)."""
 
 
 def _json_value(x: Any):
@@ -107,7 +111,13 @@ def chunk_function(program: Program, devices: int):
     def one_lane(state, start):
         return jax.lax.scan(iteration, state, start + jnp.arange(length, dtype=jnp.int32))
 
-    lanes = jax.vmap(one_lane, in_axes=(0, None))
+    if program.lane_mode == "vmap":
+        lanes = jax.vmap(one_lane, in_axes=(0, None))
+    elif program.lane_mode == "map":
+        def lanes(state, start):
+            return jax.lax.map(lambda s: one_lane(s, start), state)
+    else:
+        raise UserError(f"unknown lane mode {program.lane_mode!r}; known: vmap, map")
     if devices <= 1:
         return jax.jit(lanes)
     sharded = jax.pmap(lanes, in_axes=(0, None))

@@ -3,7 +3,7 @@
 | preset  | meant for                          | PPO iteration                 | default budget |
 |---------|------------------------------------|-------------------------------|----------------|
 | `tiny`  | tests (seconds after compiling)    | 8 envs x 32 steps, 2 epochs   | 1,024 steps    |
-| `cpu`   | this 2-core CPU (minutes)          | 32 envs x 128 steps, 4 epochs | 240,000 steps  |
+| `cpu`   | this 2-core CPU (minutes)          | 32 envs x 128 steps, 4 epochs | 200,000 steps  |
 | `paper` | Table C.1 at 30 M steps (a GPU)    | 64 envs x 256 steps, 30 epochs| 30,000,000     |
 
 `paper` is `PPOConfig()` and every curriculum config at its thesis default (docs/curricula.md);
@@ -88,10 +88,10 @@ PRESETS: dict[str, Preset] = {
             SFLConfig.__name__: dict(num_candidates=256, buffer_size=32, num_buffer_envs=16),
             VSFLConfig.__name__: dict(subsample_size=256),
         },
-        steps=240_000,
+        steps=200_000,
         finetune_steps=100_000,
         eval_episodes=10,
-        eval_every=15,
+        eval_every=10,
     ),
     "paper": Preset(
         name="paper",

@@ -64,12 +64,13 @@ class TrainSpec:
     eval_episodes: int
     eval_every: int
     eval_greedy: bool = False
+    lane_mode: str = "vmap"
 
     def to_json(self) -> dict:
         return {"kind": "train", "method": self.method, "preset": self.preset, "seeds": self.seeds,
                 "ppo": self.ppo.to_dict(), "curriculum": {"type": type(self.curriculum).__name__,
                                                           **dataclasses.asdict(self.curriculum)},
-                "pool": self.pool, "steps": self.ppo.total_timesteps,
+                "pool": self.pool, "steps": self.ppo.total_timesteps, "lane_mode": self.lane_mode,
                 "eval": {"suites": self.eval_suites, "levels": self.eval_levels, "episodes": self.eval_episodes,
                          "every": self.eval_every, "greedy": self.eval_greedy},
                 "vsfl_version": __version__}
@@ -78,7 +79,8 @@ class TrainSpec:
 def resolve_spec(method: str | None, preset: str = "cpu", steps: int | None = None, seeds: int = 1,
                  pool: str | None = None, lr: float | None = None, eval_every: int | None = None,
                  eval_suites: list[str] | None = None, eval_levels: list[str] | None = None,
-                 eval_episodes: int | None = None, eval_greedy: bool = False) -> tuple[TrainSpec, LevelSet | None]:
+                 eval_episodes: int | None = None, eval_greedy: bool = False,
+                 lane_mode: str = "vmap") -> tuple[TrainSpec, LevelSet | None]:
     """A `TrainSpec` from command-line values, and the training pool (V- methods). Raises
     `UserError` for an unknown method or preset, a pool given to a non-V method, a missing or
     empty pool, or bad sizes."""
@@ -98,6 +100,8 @@ def resolve_spec(method: str | None, preset: str = "cpu", steps: int | None = No
     episodes = chosen.eval_episodes if eval_episodes is None else eval_episodes
     if episodes < 1:
         raise UserError(f"--eval-episodes must be at least 1, got {episodes}")
+    if lane_mode not in ("vmap", "map"):
+        raise UserError(f"unknown --lanes {lane_mode!r}; known: vmap, map")
     pool_set, pool_info = None, None
     if method in POOL_METHODS:
         pool_set = load_level_set(str(default_pool_path()) if pool is None else pool)
@@ -108,7 +112,7 @@ def resolve_spec(method: str | None, preset: str = "cpu", steps: int | None = No
     spec = TrainSpec(method=method, preset=preset, seeds=list(range(seeds)), ppo=config,
                      curriculum=chosen.curriculum_config(method), pool=pool_info, eval_suites=eval_suites,
                      eval_levels=list(eval_levels or []), eval_episodes=episodes, eval_every=every,
-                     eval_greedy=eval_greedy)
+                     eval_greedy=eval_greedy, lane_mode=lane_mode)
     return spec, pool_set
 
 
@@ -122,7 +126,8 @@ def spec_from_json(data: dict) -> TrainSpec:
     return TrainSpec(method=data["method"], preset=data["preset"], seeds=list(data["seeds"]),
                      ppo=PPOConfig.from_dict(data["ppo"]), curriculum=CONFIG_TYPES[data["method"]](**curriculum),
                      pool=data["pool"], eval_suites=e["suites"], eval_levels=e["levels"], eval_episodes=e["episodes"],
-                     eval_every=e["every"], eval_greedy=e.get("greedy", False))
+                     eval_every=e["every"], eval_greedy=e.get("greedy", False),
+                     lane_mode=data.get("lane_mode", "vmap"))
 
 
 def make_program(spec: TrainSpec, pool: LevelSet | None) -> Program:
@@ -137,13 +142,13 @@ def make_program(spec: TrainSpec, pool: LevelSet | None) -> Program:
                           num_envs=config.num_envs)
     curriculum = make_curriculum(spec.method, spec.curriculum, pool=None if pool is None else pool.arrays)
 
-    def init(key):
-        params_key, curriculum_key, run_key = jax.random.split(key, 3)
-        return TrainState(runner=init_runner(config, networks, params_key),
-                          curriculum_state=curriculum.init(curriculum_key), key=run_key)
-
     def initial_state():
-        return jax.jit(jax.vmap(init))(jnp.stack([jax.random.PRNGKey(s) for s in spec.seeds]))
+        keys = jnp.stack([jax.random.PRNGKey(s) for s in spec.seeds])
+        params_keys, curriculum_keys, run_keys = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 3))(keys), 1, 0)
+        # Two programs: the runner's is the same for every method (compiled once per cache).
+        runner = jax.jit(jax.vmap(lambda k: init_runner(config, networks, k)))(params_keys)
+        return TrainState(runner=runner, curriculum_state=jax.jit(jax.vmap(curriculum.init))(curriculum_keys),
+                          key=run_keys)
 
     def step(state: TrainState, index):
         key, iteration_key = jax.random.split(state.key)
@@ -151,7 +156,8 @@ def make_program(spec: TrainSpec, pool: LevelSet | None) -> Program:
                                                             callbacks, iteration=index)
         return TrainState(runner=runner, curriculum_state=curriculum_state, key=key), metrics
 
-    return Program(config=config, lanes=[{"seed": s} for s in spec.seeds], initial_state=initial_state, step=step)
+    return Program(config=config, lanes=[{"seed": s} for s in spec.seeds], initial_state=initial_state, step=step,
+                   lane_mode=spec.lane_mode)
 
 
 class EvalHook:
