@@ -263,7 +263,7 @@ def suite_from_pool(name: str, pool_path: Path, directory: Path | None = None) -
         raise UserError(f"{pool_path}: no accepted levels to freeze")
     first = records[0]
     variant = first.get("variant")
-    seed_hint = {"vlm-shift": 11, "vlm-rotate": 12}.get(name, 0)
+    seed_hint = {"vlm-shift": 11, "vlm-rotate": 12}.get(name, 0)  # the seeds the shipped suites were made with
     made_by = {
         "command": (f"vsfl generate --generator vlm --template {variant} -n {len(records)} --seed {seed_hint} "
                     f"--servers 2 -o src/vsfl/data/pools/{name}.jsonl && python -m vsfl.generators.suites "
