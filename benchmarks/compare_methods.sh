@@ -10,6 +10,7 @@
 set -euo pipefail
 out=${1:-runs/compare-cpu}
 vsfl=${VSFL:-vsfl}
+niceness=${NICENESS:-5}
 suites=${SUITES:-procedural-shift,procedural-rotate,handmade}
 methods=(dr plr accel sfl v-uniform v-plr v-accel v-sfl)
 mkdir -p "$out"
@@ -22,8 +23,8 @@ for m in "${methods[@]}"; do
   if [[ "$m" == v-* ]]; then args+=(--pool "$out/pool.jsonl"); fi
   if [[ -d "$out/$m/checkpoints" ]]; then args=(train --out "$out/$m" --resume --quiet); fi
   start=$(date +%s)
-  nice -n 10 "$vsfl" "${args[@]}"
+  nice -n "$niceness" "$vsfl" "${args[@]}"
   printf '%s\t%s\n' "$m" "$(( $(date +%s) - start ))" >> "$out/times.tsv"
   touch "$out/$m/.finished"
 done
-nice -n 10 "$vsfl" plot "${methods[@]/#/$out/}" --out "$out/plots"
+nice -n "$niceness" "$vsfl" plot "${methods[@]/#/$out/}" --out "$out/plots"

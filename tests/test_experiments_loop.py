@@ -135,3 +135,18 @@ def test_truncate_keeps_lines_up_to_the_checkpoint(tmp_path):
     path.write_text('{"iteration": 1}\n{"iteration": 4}\n{"iteration": 2}\n{"iter')
     truncate_jsonl(path, 2)
     assert path.read_text() == '{"iteration": 1}\n{"iteration": 2}\n'
+
+
+def test_lanes_one_after_another_give_the_same_run_and_resume_exactly(full_run, tmp_path):
+    """`lane_mode="map"` (lax.map over lanes): same result as the vmap for this exact stand-in,
+    and a split run resumes to it."""
+    _, full_state, _, _ = full_run
+    mapped = Program(config=CONFIG, lanes=PROGRAM.lanes, initial_state=initial_state, step=toy_step, lane_mode="map")
+    run_loop(mapped, tmp_path, progress=False, stop_after_chunks=1)
+    state, finished = run_loop(mapped, tmp_path, progress=False, resume=True)
+    assert finished
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(full_state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    bad = Program(config=CONFIG, lanes=PROGRAM.lanes, initial_state=initial_state, step=toy_step, lane_mode="scan")
+    with pytest.raises(UserError, match="unknown lane mode"):
+        chunk_function(bad, devices=1)
