@@ -11,7 +11,7 @@ set -euo pipefail
 out=${1:-runs/compare-cpu}
 vsfl=${VSFL:-vsfl}
 niceness=${NICENESS:-5}
-suites=${SUITES:-procedural-shift,procedural-rotate,handmade}
+suites=${SUITES:-vlm-shift,procedural-shift,procedural-rotate,handmade}
 methods=(dr plr accel sfl v-uniform v-plr v-accel v-sfl)
 mkdir -p "$out"
 if [[ ! -f "$out/pool.jsonl" ]]; then

@@ -230,3 +230,25 @@ def test_bad_arguments_are_one_line_and_exit_2(env, tmp_path):
         err = result.stderr.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("vsfl: error: "), (args, result.stderr)
         assert expected in err[0], (args, err[0])
+
+
+def test_demo_solves_trains_v_sfl_on_the_default_pool_evaluates_and_plots(env, tmp_path):
+    """The README's main job (`make demo` runs it with the cpu preset), here on the tiny preset:
+    the plan, a finished V-SFL run on the shipped pool evaluated on every present suite, the
+    figures; run again it resumes the finished run (same summary); another preset is refused."""
+    result = run(env, "demo", "-o", tmp_path, "--preset", "tiny", "--quiet")
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = json.loads(result.stdout)
+    assert len(report["solve"]["plan"]) == 2 and report["solve"]["pymunk"]["solved"]
+    assert report["train"] == {"run": str(tmp_path / "v-sfl"), "finished": True}
+    info = json.loads((tmp_path / "v-sfl" / "run.json").read_text())
+    assert info["method"] == "v-sfl" and info["pool"]["path"].endswith("default.jsonl")
+    assert {"procedural-shift", "procedural-rotate", "handmade"} <= set(report["summary"])
+    assert all(0.0 <= v <= 1.0 for v in report["summary"].values())
+    for name in ("zero_shot_curves.png", "zero_shot_box.png", "summary.md"):
+        assert (tmp_path / "plots" / name).stat().st_size > 0
+    again = run(env, "demo", "-o", tmp_path, "--preset", "tiny", "--quiet")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "resuming" in again.stderr and json.loads(again.stdout)["summary"] == report["summary"]
+    other = run(env, "demo", "-o", tmp_path, "--preset", "cpu", "--quiet")
+    assert other.returncode == 2 and "pass the same --preset" in other.stderr

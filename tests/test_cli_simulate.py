@@ -78,9 +78,11 @@ def test_simulate_bad_files(tmp_path):
 
 
 def test_demo_finds_a_plan_and_writes_png_gif_json(tmp_path):
-    out = run("demo", "-o", str(tmp_path))
+    out = run("demo", "-o", str(tmp_path), "--no-train")  # training: tests/test_cli_learning.py
     assert out.returncode == 0, out.stderr
-    report = json.loads(out.stdout)
+    result = json.loads(out.stdout)
+    assert set(result) == {"solve"}
+    report = result["solve"]
     assert report["plan"] and report["jax"]["solved"] and report["pymunk"]["solved"]
     assert len(report["plan"]) == 2  # the template needs both clicks
     for name in ("hole_hard.png", "hole_hard_solution.gif", "hole_hard_solution.json"):

@@ -1,4 +1,5 @@
-"""`vsfl solve LEVEL.json` and `vsfl demo`: find a solving click plan by batched search."""
+"""`vsfl solve LEVEL.json`: find a solving click plan by batched search (also the first part of
+`vsfl demo`)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ import typer
 
 
 def _solve_and_report(level, name: str, out_dir: Path, max_clicks: int) -> dict:
+    """Render `level`, search its best plan of at most `max_clicks` clicks, write the PNG, the GIF
+    of the solved rollout (when one is found) and `<name>_solution.json`; return that report."""
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -63,17 +66,5 @@ def solve(
         raise typer.Exit(1)
 
 
-def demo(
-    out: Path = typer.Option(Path("out"), "-o", "--out", help="Folder for the outputs."),
-) -> None:
-    """Offline demo: render the thesis template, find a plan that solves it with the batched
-    simulator, print it and write a GIF of the solved rollout."""
-    from vsfl.game.builtin import TEMPLATE_NAME, template
-
-    report = _solve_and_report(template(), TEMPLATE_NAME, out, 2)
-    print(json.dumps(report))
-
-
 def register(app: typer.Typer) -> None:
     app.command("solve")(solve)
-    app.command("demo")(demo)
