@@ -81,7 +81,7 @@ def train_args(method: str, out: Path, folder: Path, *extra) -> list:
 def runs(env, levels_folder, tmp_path_factory):
     """One tiny training run per method (2 seeds), plus a PLR run stopped after one chunk."""
     root = tmp_path_factory.mktemp("runs")
-    commands = [train_args(m, root / m, levels_folder) for m in METHODS]
+    commands = [train_args(m, root / m, levels_folder, *(["--tensorboard"] if m == "dr" else [])) for m in METHODS]
     commands.append(train_args("plr", root / "plr-split", levels_folder, "--stop-after-chunks", 1))
     results = run_all(env, commands)
     for args, result in zip(commands, results):
@@ -109,6 +109,11 @@ def test_every_method_trains_end_to_end(runs, method):
         if method in ("dr", "v-uniform"):
             assert len(mine) == 4 and mine[-1]["charts/score_steps"] == 0
     assert (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
+    if method == "dr":  # --tensorboard: event files per seed, beside the JSONL logs
+        for seed in (0, 1):
+            assert any((run_dir / "tensorboard" / f"seed-{seed}").glob("events.out.tfevents.*"))
+    else:
+        assert not (run_dir / "tensorboard").exists()
     evals = lines(run_dir / "eval.jsonl")
     name = f"eval/{Path(info['eval']['levels'][0]).name}/levels"
     assert {line["iteration"] for line in evals} >= {0}
@@ -219,6 +224,7 @@ BAD_ARGUMENTS = [
     (["finetune", "--from", "{tmp}/empty", "--levels", "handmade", "--out", "{tmp}/f"], "no checkpoint"),
     (["finetune", "--from", "scratch", "--levels", "no-such-suite", "--out", "{tmp}/g"], "no-such-suite"),
     (["plot", "{tmp}/empty", "--out", "{tmp}/h"], "not a run folder"),
+    (["tensorboard", "{tmp}/empty"], "not a run folder"),
 ]
 
 

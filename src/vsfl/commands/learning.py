@@ -7,6 +7,7 @@
     vsfl finetune --from RUN_DIR|CKPT|scratch --levels SUITE[,SUITE]|PATH --steps N --out DIR
                [--mode multi|single] [--critic-from RUN_DIR] [--preset cpu] [--resume]
     vsfl plot RUN_DIR [RUN_DIR ...] --out DIR [--label NAME ...]
+    vsfl tensorboard RUN_DIR [RUN_DIR ...]   (also: --tensorboard on train and finetune)
 
 Bad arguments (unknown method or preset, a missing pool or checkpoint, --resume on a folder
 without a run) are one line on stderr and exit code 2.
@@ -58,6 +59,7 @@ def train(
     lanes: Annotated[str | None, typer.Option(help="Seeds on one device: vmap (batched) or map (one after another; "
                                                    "PLR/ACCEL branch for real) [default: vmap].")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+    tensorboard: Annotated[bool, typer.Option("--tensorboard", help="Also write TensorBoard event files to RUN_DIR/tensorboard (extra: tensorboard).")] = False,
     stop_after_chunks: Annotated[int | None, typer.Option(hidden=True, help="Stop after N chunks (split a run).")] = None,
 ) -> None:
     """Train a policy with a curriculum method until the training-step budget is spent.
@@ -96,7 +98,7 @@ def train(
                   f"{config.total_timesteps:,} training steps x {len(spec.seeds)} seed(s), "
                   f"{config.num_envs} envs x {config.num_steps} steps per iteration{pool_note}")
     _, finished = train_run.train(spec, level_pool, out, resume=resume, progress=not quiet,
-                                  stop_after_chunks=stop_after_chunks, console=console)
+                                  stop_after_chunks=stop_after_chunks, console=console, tensorboard=tensorboard)
     console.print(f"{'finished' if finished else 'stopped (resume with --resume)'}: {out}")
 
 
@@ -144,6 +146,7 @@ def finetune(
     eval_episodes: Annotated[int | None, typer.Option(help="Episodes per level (default: the preset's).")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
+    tensorboard: Annotated[bool, typer.Option("--tensorboard", help="Also write TensorBoard event files to RUN_DIR/tensorboard (extra: tensorboard).")] = False,
     stop_after_chunks: Annotated[int | None, typer.Option(hidden=True)] = None,
 ) -> None:
     """Fine-tune a trained policy (or a fresh one) on given levels (thesis §5.3)."""
@@ -162,7 +165,7 @@ def finetune(
     console.print(f"{'resuming' if resume else 'fine-tuning'} {spec.source}{critic} on {level_set.name} "
                   f"({level_set.size} levels, {spec.mode}-task): {spec.ppo.total_timesteps:,} steps per lane")
     _, finished = ft.finetune(spec, level_set, out, resume=resume, progress=not quiet,
-                              stop_after_chunks=stop_after_chunks, console=console)
+                              stop_after_chunks=stop_after_chunks, console=console, tensorboard=tensorboard)
     console.print(f"{'finished' if finished else 'stopped (resume with --resume)'}: {out}")
 
 
@@ -181,8 +184,21 @@ def plot(
     _console().print("wrote " + ", ".join(str(p) for p in written))
 
 
+def tensorboard_export(
+    runs: Annotated[list[Path], typer.Argument(metavar="RUN_DIR...", help="Training and fine-tuning run folders.")],
+) -> None:
+    """Write TensorBoard event files of finished or running runs from their JSONL logs
+    (RUN_DIR/tensorboard; view with `tensorboard --logdir RUN_DIR/tensorboard`)."""
+    from vsfl.experiments.tensorboard import export_run
+
+    for run_dir in runs:
+        folder, count = export_run(run_dir)
+        _console().print(f"{run_dir}: {count} log lines -> {folder}")
+
+
 def register(app: typer.Typer) -> None:
     app.command("train")(train)
     app.command("eval")(evaluate)
     app.command("finetune")(finetune)
     app.command("plot")(plot)
+    app.command("tensorboard")(tensorboard_export)

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 
@@ -31,11 +32,12 @@ from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
 from vsfl.experiments.loop import RUN_FILE, Program, progress_of, run_loop
 from vsfl.experiments.presets import budget_config, get_preset
+from vsfl.experiments.tensorboard import following
 from vsfl.experiments.testsets import LevelSet, load_level_set, merge_sets, read_levels, write_levels
 from vsfl.ppo import checkpoint
 from vsfl.ppo.config import PPOConfig
 from vsfl.ppo.networks import make_networks
-from vsfl.ppo.runner import Runner, init_runner, make_optimizer
+from vsfl.ppo.runner import Runner, make_optimizer
 from vsfl.ppo.scoring import make_rollout_and_score
 from vsfl.ppo.train import TrainState
 
@@ -267,11 +269,13 @@ def _set_of_levels(levels: LevelSet, specs: list[str]) -> list[str]:
 
 
 def finetune(spec: FinetuneSpec, levels: LevelSet, run_dir: str | Path, *, resume: bool = False,
-             progress: bool = True, stop_after_chunks: int | None = None, console=None):
+             progress: bool = True, stop_after_chunks: int | None = None, console=None,
+          tensorboard: bool = False):
     """Run or resume the fine-tuning run `spec` in `run_dir`. Returns (state, finished)."""
     run_dir = Path(run_dir)
     program = make_program(spec, levels)
     hook = FinetuneEvalHook(run_dir, spec, levels, program.lanes, console)
+    on_chunk, tb_log = following(hook, run_dir, tensorboard)  # fails fast without tensorboardX
     if console is not None:
         for note in levels.notes:
             console.print(f"note: {note}")
@@ -290,8 +294,12 @@ def finetune(spec: FinetuneSpec, levels: LevelSet, run_dir: str | Path, *, resum
         write_levels(run_dir / LEVELS_FILE, levels)
     run_info = {"kind": "finetune", "method": spec.source_method, "seeds": spec.seeds, "mode": spec.mode,
                 "critic_method": spec.critic_method}
-    return run_loop(program, run_dir, resume=resume, run_info=run_info, on_chunk=hook, progress=progress,
-                    stop_after_chunks=stop_after_chunks, label="finetune", extra_logs=(ev.EVAL_FILE,))
+    try:
+        return run_loop(program, run_dir, resume=resume, run_info=run_info, on_chunk=on_chunk, progress=progress,
+                        stop_after_chunks=stop_after_chunks, label="finetune", extra_logs=(ev.EVAL_FILE,))
+    finally:
+        if tb_log is not None:
+            tb_log.close()
 
 
 def load_run(run_dir: str | Path) -> tuple[FinetuneSpec, LevelSet]:

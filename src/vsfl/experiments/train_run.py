@@ -37,8 +37,15 @@ from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
 from vsfl.experiments.loop import RUN_FILE, Program, progress_of, run_loop
 from vsfl.experiments.presets import budget_config, get_preset
-from vsfl.experiments.testsets import LevelSet, default_pool_path, evaluation_sets, load_level_set, read_levels, \
-    write_levels
+from vsfl.experiments.tensorboard import following
+from vsfl.experiments.testsets import (
+    LevelSet,
+    default_pool_path,
+    evaluation_sets,
+    load_level_set,
+    read_levels,
+    write_levels,
+)
 from vsfl.ppo import checkpoint
 from vsfl.ppo.config import PPOConfig
 from vsfl.ppo.networks import make_networks
@@ -196,7 +203,8 @@ class EvalHook:
 
 
 def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume: bool = False,
-          progress: bool = True, stop_after_chunks: int | None = None, console=None) -> tuple[TrainState, bool]:
+          progress: bool = True, stop_after_chunks: int | None = None, console=None,
+          tensorboard: bool = False) -> tuple[TrainState, bool]:
     """Run or resume the training run `spec` in `run_dir` (see the module docstring). Returns
     the final state (lane axis) and whether the budget is spent."""
     run_dir = Path(run_dir)
@@ -210,6 +218,7 @@ def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume
     program = make_program(spec, pool)
     hook = EvalHook(run_dir, make_networks(spec.ppo), spec.ppo.env_params(), sets, program.lanes,
                     spec.eval_episodes, spec.eval_every, spec.eval_greedy, console)
+    on_chunk, tb_log = following(hook, run_dir, tensorboard)  # fails fast without tensorboardX
     if resume:
         hook.last = checkpoint.latest_iteration(run_dir) or 0
     else:
@@ -221,8 +230,12 @@ def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume
         (run_dir / RUN_FILE).write_text(json.dumps(info, indent=1) + "\n")
         if pool is not None:
             write_levels(run_dir / POOL_SNAPSHOT, pool)
-    return run_loop(program, run_dir, resume=resume, run_info=_run_info(spec), on_chunk=hook, progress=progress,
-                    stop_after_chunks=stop_after_chunks, extra_logs=(ev.EVAL_FILE,))
+    try:
+        return run_loop(program, run_dir, resume=resume, run_info=_run_info(spec), on_chunk=on_chunk, progress=progress,
+                        stop_after_chunks=stop_after_chunks, extra_logs=(ev.EVAL_FILE,))
+    finally:
+        if tb_log is not None:
+            tb_log.close()
 
 
 def _run_info(spec: TrainSpec) -> dict:
