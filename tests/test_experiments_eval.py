@@ -52,13 +52,21 @@ def test_a_folder_is_a_test_set_named_by_file_and_refused_levels_are_notes(folde
     assert len(levels.notes) == 1 and "two_balls" in levels.notes[0] and "2 balls" in levels.notes[0]
 
 
-def test_suites_absent_are_skipped_with_a_note_and_errors_when_asked_for(folder):
+def test_suites_absent_are_skipped_with_a_note_and_errors_when_asked_for(folder, tmp_path, monkeypatch):
+    import shutil
+
+    from vsfl.generators import list_suites, suites
+
+    present = tmp_path / "suites"  # a suite folder holding two of the shipped suites only
+    present.mkdir()
+    for name in ("procedural-shift", "handmade"):
+        shutil.copy(suites.suite_path(name), present)
+    monkeypatch.setattr(suites, "suites_dir", lambda: present)
     sets, notes = evaluation_sets(None, [str(folder)])
     names = [s.name for s in sets]
-    assert "procedural-shift" in names and "handmade" in names and names[-1] == folder.name
-    from vsfl.generators import list_suites
-
+    assert names == ["procedural-shift", "handmade", folder.name]
     absent = [info.name for info in list_suites() if not info.present]
+    assert {"procedural-rotate", "vlm-shift", "vlm-rotate"} <= set(absent)
     assert all(any(name in note for note in notes) for name in absent)
     for name in absent:
         with pytest.raises(UserError, match="not present"):

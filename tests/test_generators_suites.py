@@ -14,7 +14,7 @@ from vsfl.generators import suites as S
 from vsfl.generators.handmade import DESIGNS, design_levels
 from vsfl.generators.plan_search import play_plan, play_plans_jax
 
-PRESENT = {"procedural-shift": 100, "procedural-rotate": 100, "handmade": 15}
+PRESENT = {"procedural-shift": 100, "procedural-rotate": 100, "handmade": 15, "vlm-shift": 46, "vlm-rotate": 47}
 
 
 def test_list_suites_names_and_counts():
@@ -22,8 +22,6 @@ def test_list_suites_names_and_counts():
     assert list(infos)[:5] == ["procedural-shift", "procedural-rotate", "handmade", "vlm-shift", "vlm-rotate"]
     for name, count in PRESENT.items():
         assert infos[name].present and infos[name].count == count
-    for name in ("vlm-shift", "vlm-rotate"):
-        assert infos[name].present == infos[name].path.is_file()
 
 
 @pytest.mark.parametrize("name", [info.name for info in S.list_suites() if info.present])
