@@ -31,7 +31,7 @@ def bench_train(
                                   baseline_processes=baseline_processes, skip_baseline=skip_baseline,
                                   log=lambda m: status.update(m))
     for line in format_report(results):
-        console.print(line, markup=False, highlight=False)
+        console.print(line, markup=False, highlight=False, soft_wrap=True)  # a table row stays one line
     if json_out:
         json_out.write_text(json.dumps(results, indent=2))
 

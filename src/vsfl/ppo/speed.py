@@ -180,7 +180,7 @@ def format_report(results: dict) -> list[str]:
         lines.append(f"| rollout (simulate + act), steps/s | {ours['rollout_steps_per_s']:,.0f} | "
                      f"{base['rollout_steps_per_s']:,.0f} | {rollout_ratio} | >= {TARGETS['rollout_ratio']:.0f}x |")
         lines.append(f"| update per 16,384-step iteration (30 epochs), s | {ours['update_s']:.2f} | "
-                     f"{base['update_s']:.2f} | {ratio(base['update_s'], ours['update_s'])} faster | |")
+                     f"{base['update_s']:.2f} | {ratio(base['update_s'], ours['update_s'])} speed-up | |")
     else:
         lines.append(f"| rollout (simulate + act), steps/s | {ours['rollout_steps_per_s']:,.0f} | - | - | |")
         lines.append(f"| update per iteration (30 epochs), s | {ours['update_s']:.2f} | - | - | |")
