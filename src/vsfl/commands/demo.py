@@ -70,7 +70,7 @@ def demo(
                       f"x {len(spec.seeds)} seed(s) -> {run_dir}")
         _, finished = train_run.train(spec, pool, run_dir, resume=resume, progress=not quiet, console=console)
         written = make_plots([run_dir], out / "plots")
-        console.print((out / "plots" / "summary.md").read_text(), end="")
+        console.print((out / "plots" / "summary.md").read_text(), end="", soft_wrap=True)
         console.print("wrote " + ", ".join(str(p) for p in written))
         result["train"] = {"run": str(run_dir), "finished": finished}
         result["plots"] = [str(p) for p in written]
