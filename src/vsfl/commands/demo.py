@@ -23,6 +23,8 @@ from typing import Annotated
 
 import typer
 
+from vsfl.errors import UserError
+
 DEMO_METHOD = "v-sfl"
 """The method the demo trains (the thesis' own)."""
 
@@ -48,6 +50,12 @@ def demo(
     from vsfl.commands.solve import _solve_and_report
     from vsfl.game.builtin import TEMPLATE_NAME, template
 
+    if train:  # bad training options fail before the search, not after it
+        from vsfl.experiments.presets import get_preset
+
+        get_preset(preset)
+        if seeds < 1:
+            raise UserError(f"--seeds must be at least 1, got {seeds}")
     console = Console(stderr=True)
     result: dict = {"solve": _solve_and_report(template(), TEMPLATE_NAME, out, 2)}
     if train:
@@ -59,8 +67,6 @@ def demo(
         if resume:
             spec, pool = train_run.load_run(run_dir)
             if spec.method != DEMO_METHOD or spec.preset != preset or len(spec.seeds) != seeds:
-                from vsfl.errors import UserError
-
                 raise UserError(f"{run_dir} holds a {spec.method} run ({spec.preset} preset, {len(spec.seeds)} "
                                 f"seed(s)); remove it or pass the same --preset/--seeds")
         else:

@@ -270,7 +270,7 @@ def _set_of_levels(levels: LevelSet, specs: list[str]) -> list[str]:
 
 def finetune(spec: FinetuneSpec, levels: LevelSet, run_dir: str | Path, *, resume: bool = False,
              progress: bool = True, stop_after_chunks: int | None = None, console=None,
-          tensorboard: bool = False):
+             tensorboard: bool = False):
     """Run or resume the fine-tuning run `spec` in `run_dir`. Returns (state, finished)."""
     run_dir = Path(run_dir)
     program = make_program(spec, levels)
