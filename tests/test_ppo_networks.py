@@ -82,3 +82,25 @@ def test_actor_and_critic_share_no_parameters():
     assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads["critic"]))  # ...no shared leaf
     assert any(float(jnp.abs(g).max()) > 0.0 for g in jax.tree.leaves(grads["actor"]))
     assert OBSERVATION_SIZE == obs.shape[-1]
+
+
+def test_row_by_row_and_single_product_forms_agree():
+    """Batches at or above ROW_BY_ROW_MIN_SAMPLES take the row-by-row path; the same samples
+    padded below it take the single-product path. Both must give the same outputs and gradients."""
+    from vsfl.ppo.networks import ROW_BY_ROW_MIN_SAMPLES
+
+    big = np.stack([observation(1 + i % MAX_OBJECTS, i) for i in range(ROW_BY_ROW_MIN_SAMPLES)])
+    big[3, :OBJECT_PART] = 0.0  # an empty scene pools to zeros on both paths
+    small = big[:8]
+    logits_big, value_big = outputs(big)
+    logits_small, value_small = outputs(small)
+    np.testing.assert_allclose(logits_big[:8], logits_small, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(value_big[:8], value_small, rtol=1e-5, atol=1e-6)
+
+    def loss(params, obs):
+        return jnp.sum(NETWORKS.logits(params, obs)[:8] ** 2) + jnp.sum(NETWORKS.value(params, obs)[:8] ** 2)
+
+    grad_big = jax.grad(loss)(PARAMS, jnp.asarray(big))
+    grad_small = jax.grad(loss)(PARAMS, jnp.asarray(small))
+    for a, b in zip(jax.tree.leaves(grad_big), jax.tree.leaves(grad_small), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)

@@ -17,6 +17,13 @@ that block order not matter); sum keeps how many objects there are and how much 
 max keeps the extreme ones. Action encodings are concatenated, not pooled, because action k
 clicks the k-th eliminable block: the logits must know which slot is which.
 
+On batches of `ROW_BY_ROW_MIN_SAMPLES` samples or more (the update's minibatches), the shared
+encoders are applied row by row (12 products [B, 9] @ [9, 32], 7 of [B, 2] @ [2, 8]) instead of
+as one product over [B x 12, 9]. The function and the parameters are the same. XLA:CPU runs
+the row-by-row form of the whole PPO gradient step ~20-25% faster on the 2-core machine
+(benchmarks/RESULTS.md, "PPO training speed"). On the rollout's small batches it gains nothing
+and compiles ~1 s slower, so there the single product is kept.
+
 Initialisation follows CleanRL: orthogonal weights, gain sqrt(2) in hidden layers, 0.01 on the
 actor's head, 1 on the critic's head, zero biases.
 """
@@ -35,6 +42,10 @@ from vsfl.constants import MAX_OBJECTS, NUM_ACTIONS, OBJECT_FEATURES, OBSERVATIO
 
 OBJECT_PART = MAX_OBJECTS * OBJECT_FEATURES
 """Observation floats that describe objects (12 x 9 = 108); the rest are action positions."""
+
+ROW_BY_ROW_MIN_SAMPLES = 1024
+"""Batches of at least this many samples encode the object and action rows one at a time (see
+the module docstring); smaller ones in one product. Both forms compute the same function."""
 
 _ACTIVATIONS = {"tanh": jnp.tanh, "relu": nn.relu}
 
@@ -72,18 +83,33 @@ class Tower(nn.Module):
         hidden_gain = float(np.sqrt(2.0))
         objects, actions = split_observation(obs)
 
-        # OBJECTS: one encoder applied to every row (a batched matmul over [..., 12, 9]).
-        present = jnp.any(objects != 0.0, axis=-1, keepdims=True)  # [..., 12, 1]
-        h = act(_dense(self.object_hidden, hidden_gain, "object_1")(objects))
-        h = act(_dense(self.object_embed, hidden_gain, "object_2")(h))
-        pooled_sum = jnp.sum(jnp.where(present, h, 0.0), axis=-2)
-        pooled_max = jnp.max(jnp.where(present, h, -jnp.inf), axis=-2)
-        pooled_max = jnp.where(jnp.any(present, axis=-2), pooled_max, 0.0)
-
-        # ACTIONS: one encoder per action slot, outputs kept in action order.
-        a = act(_dense(self.action_hidden, hidden_gain, "action_1")(actions))
-        a = act(_dense(self.action_embed, hidden_gain, "action_2")(a))
-        a = a.reshape(a.shape[:-2] + (NUM_ACTIONS * self.action_embed,))
+        # OBJECTS: one encoder (the same two layers) applied to every row, pooled over the rows.
+        object_1 = _dense(self.object_hidden, hidden_gain, "object_1")
+        object_2 = _dense(self.object_embed, hidden_gain, "object_2")
+        action_1 = _dense(self.action_hidden, hidden_gain, "action_1")
+        action_2 = _dense(self.action_embed, hidden_gain, "action_2")
+        samples = int(np.prod(obs.shape[:-1]))
+        if samples >= ROW_BY_ROW_MIN_SAMPLES:
+            pooled_sum, pooled_max, any_present = 0.0, -jnp.inf, False
+            for row in range(MAX_OBJECTS):
+                features = objects[..., row, :]
+                present = jnp.any(features != 0.0, axis=-1, keepdims=True)  # [..., 1]
+                h = act(object_2(act(object_1(features))))
+                pooled_sum = pooled_sum + jnp.where(present, h, 0.0)
+                pooled_max = jnp.maximum(pooled_max, jnp.where(present, h, -jnp.inf))
+                any_present = jnp.logical_or(any_present, present)
+            # ACTIONS: one encoder per action slot, outputs kept in action order.
+            a = jnp.concatenate([act(action_2(act(action_1(actions[..., slot, :])))) for slot in range(NUM_ACTIONS)],
+                                axis=-1)
+        else:
+            present = jnp.any(objects != 0.0, axis=-1, keepdims=True)  # [..., 12, 1]
+            h = act(object_2(act(object_1(objects))))
+            pooled_sum = jnp.sum(jnp.where(present, h, 0.0), axis=-2)
+            pooled_max = jnp.max(jnp.where(present, h, -jnp.inf), axis=-2)
+            any_present = jnp.any(present, axis=-2)
+            a = act(action_2(act(action_1(actions))))
+            a = a.reshape(a.shape[:-2] + (NUM_ACTIONS * self.action_embed,))
+        pooled_max = jnp.where(any_present, pooled_max, 0.0)
 
         x = jnp.concatenate([pooled_sum, pooled_max, a], axis=-1)
         for i, width in enumerate(self.mlp_hidden):
