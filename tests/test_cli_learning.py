@@ -41,7 +41,8 @@ def env(tmp_path_factory):
 
 
 def run(env, *args, timeout=600) -> subprocess.CompletedProcess:
-    return subprocess.run([*VSFL, *map(str, args)], capture_output=True, text=True, env=env, timeout=timeout)
+    return subprocess.run([*VSFL, *map(str, args)],
+                          check=False, capture_output=True, text=True, env=env, timeout=timeout)
 
 
 def run_all(env, commands: list[list], parallel: int = 2) -> list[subprocess.CompletedProcess]:
@@ -145,7 +146,7 @@ def test_resume_after_a_stop_equals_the_uninterrupted_run(env, runs):
 
 def test_eval_of_a_checkpoint_on_a_two_level_folder(env, runs, levels_folder, tmp_path):
     root, _, _ = runs
-    checkpoint_dir = sorted((root / "dr" / "checkpoints").iterdir(), key=lambda p: int(p.name))[-1]
+    checkpoint_dir = max((root / "dr" / "checkpoints").iterdir(), key=lambda p: int(p.name))
     result = run(env, "eval", checkpoint_dir, "--levels", levels_folder, "--episodes", 3, "--out", tmp_path)
     assert result.returncode == 0, result.stderr
     data = json.loads((tmp_path / "eval.json").read_text())

@@ -23,7 +23,8 @@ VSFL = [sys.executable, "-m", "vsfl.cli"]
 
 def run(*args: str | Path, cwd: Path | None = None, command: list[str] = VSFL) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONWARNINGS="ignore", COLUMNS="200")
-    return subprocess.run([*command, *map(str, args)], capture_output=True, text=True, cwd=cwd, env=env, timeout=120)
+    return subprocess.run([*command, *map(str, args)],
+                          check=False, capture_output=True, text=True, cwd=cwd, env=env, timeout=120)
 
 
 def assert_no_traceback(result: subprocess.CompletedProcess) -> None:

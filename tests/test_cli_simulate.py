@@ -12,7 +12,7 @@ VSFL = [sys.executable, "-m", "vsfl.cli"]
 
 
 def run(*args, cwd=None):
-    return subprocess.run([*VSFL, *args], capture_output=True, text=True, cwd=cwd, timeout=600)
+    return subprocess.run([*VSFL, *args], check=False, capture_output=True, text=True, cwd=cwd, timeout=600)
 
 
 @pytest.fixture(scope="module")

@@ -113,5 +113,5 @@ def test_sfl_top_k_breaks_ties_by_lower_index():
 
 
 def test_sfl_top_k_with_nothing_finished_marks_everything_invalid():
-    indices, _, valid = S.sfl_top_k(jnp.full(4, 0.5), jnp.zeros(4, jnp.int32), 2)
+    _indices, _, valid = S.sfl_top_k(jnp.full(4, 0.5), jnp.zeros(4, jnp.int32), 2)
     assert not bool(valid.any())

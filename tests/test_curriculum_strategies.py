@@ -237,7 +237,7 @@ def test_sfl_reevaluates_every_interval_and_trains_on_the_top_k():
     # the buffer is the top-K of the last evaluation, never-finished candidates (x < 200) excluded
     candidates = runner["estimate_levels"]
     _, p, finished = estimate_success(new_runner(), None, candidates)
-    indices, _, valid = sfl_top_k(p, finished, 6)
+    indices, _, _valid = sfl_top_k(p, finished, 6)
     np.testing.assert_array_equal(state.levels.ball, candidates.ball[indices])
     top_x = np.asarray(state.levels.ball[:, 0])[np.asarray(state.valid)]
     assert (top_x >= 200.0).all()

@@ -68,7 +68,7 @@ def test_click_rule_first_overlapping_block_and_no_end_caps():
         "ball": [[50, 50, 10]], "eli": [0, 1, 1, 0], "dynamic": [0, 0, 0, 1]})
     arrays = from_level(level)
     active = arrays.block_exists
-    click = lambda p, act=active: int(rules.clicked_block(arrays, act, jnp.asarray(p, jnp.float32)))  # noqa: E731
+    click = lambda p, act=active: int(rules.clicked_block(arrays, act, jnp.asarray(p, jnp.float32)))
     assert click((200.0, 300.0)) == 1  # block 0 is fixed; block 1 crosses there
     assert click((450.0, 300.0)) == 2
     assert click((505.0, 300.0)) == -1  # past the end: caps are not clickable
@@ -107,10 +107,10 @@ def test_step_reward_elimination_and_success():
 
 
 def test_truncation_at_15_seconds_after_38_decisions():
-    obs, state = E.reset_to_level(KEY, from_level(template()), PARAMS)
+    _obs, state = E.reset_to_level(KEY, from_level(template()), PARAMS)
     step = jax.jit(lambda s: E.step(KEY, s, 0, PARAMS))
     for decision in range(1, 39):
-        obs, state, reward, term, trunc, info = step(state)
+        _obs, state, reward, term, trunc, info = step(state)
         assert not bool(term)
         assert bool(trunc) == (decision == 38)
     assert int(state.frame) == 900
@@ -124,7 +124,7 @@ def test_auto_reset_starts_a_fresh_episode_on_the_given_level():
     level = from_level(template())
     _, state = E.reset_to_level(KEY, level, PARAMS)
     state = state.replace(frame=jnp.int32(888))
-    obs, new_state, reward, term, trunc, info = E.auto_reset_step(KEY, state, jnp.int32(0), PARAMS, level)
+    obs, new_state, _reward, _term, trunc, _info = E.auto_reset_step(KEY, state, jnp.int32(0), PARAMS, level)
     assert bool(trunc)
     assert int(new_state.frame) == 0
     fresh_obs, _ = E.reset_to_level(KEY, level, PARAMS)

@@ -9,11 +9,11 @@ import pytest
 
 from vsfl.errors import UserError
 from vsfl.experiments import finetune as ft
+from vsfl.experiments.presets import get_preset
 from vsfl.ppo import checkpoint
 from vsfl.ppo.networks import make_networks
 from vsfl.ppo.runner import init_runner
 from vsfl.ppo.train import TrainState
-from vsfl.experiments.presets import get_preset
 
 CONFIG = get_preset("tiny").ppo_config()
 

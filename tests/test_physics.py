@@ -149,7 +149,7 @@ def test_vmap_equals_single_scenes_and_frame_budget_freezes():
         scene, active = scene_of([((50.0, 300.0 + 10 * i), (550.0, 320.0 - 10 * i))], 10.0 + i)
         scenes.append(scene)
         starts.append(jax_sim.initial_state(jnp.array([100.0 + 50 * i, 100.0]), active))
-    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
     budgets = jnp.array([90, 90, 10, 0, 90])
     batched, ran = jax.jit(jax.vmap(lambda s, sc, b: jax_sim.run_frames(s, sc, params, 90, b)))(
         stack(starts), stack(scenes), budgets)
@@ -189,7 +189,7 @@ def test_batched_step_compiles_once():
 
     scene, active = scene_of([((0.0, 500.0), (600.0, 500.0))], 10.0)
     state = jax_sim.initial_state(jnp.array([300.0, 100.0]), active)
-    batch = lambda t: jax.tree.map(lambda x: jnp.broadcast_to(x, (4,) + x.shape), t)  # noqa: E731
+    batch = lambda t: jax.tree.map(lambda x: jnp.broadcast_to(x, (4,) + x.shape), t)
     s, sc = batch(state), batch(scene)
     for _ in range(5):
         s = advance(s, sc)

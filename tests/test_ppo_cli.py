@@ -5,7 +5,8 @@ import sys
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "vsfl.cli", *args], capture_output=True, text=True, timeout=120)
+    return subprocess.run([sys.executable, "-m", "vsfl.cli", *args],
+                          check=False, capture_output=True, text=True, timeout=120)
 
 
 def test_bench_train_is_listed():

@@ -50,7 +50,7 @@ def test_permuting_object_rows_changes_nothing():
 
 def test_zero_rows_are_ignored_but_real_rows_count():
     obs = observation(4, 5)
-    base_logits, base_value = outputs(obs)
+    _base_logits, base_value = outputs(obs)
     # Removing an object (zeroing its row, as elimination does) changes the output...
     removed = obs.copy()
     removed[OBJECT_FEATURES:2 * OBJECT_FEATURES] = 0.0

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 iphyre_sim = pytest.importorskip("iphyre.simulator", reason="the iphyre test dependency is not installed")
-from iphyre.games import GAMES, PARAS  # noqa: E402
+from iphyre.games import GAMES, PARAS
 
-from vsfl.physics.pymunk_backend import PymunkGame  # noqa: E402
+from vsfl.physics.pymunk_backend import PymunkGame
 
 
 @pytest.mark.parametrize("fps", [60, 10])

@@ -368,7 +368,7 @@ def test_pixel_identical_to_pymunk_pygame_drawing_on_the_iphyre_games():
     for name, level in iphyre_games().items():
         game = PymunkGame(level.blocks, level.balls, level.eli, level.dynamic, level.joints, level.springs)
         first_eliminable = game.action_points()[1]
-        for frame in range(0, 181):
+        for frame in range(181):
             if frame in (0, 90, 180):  # start, after a click at 0.5 s, 3 s in
                 mine = pixels(render_frame(level, frame_of_pymunk_game(game, level)))
                 differing = int(np.any(mine != pygame_picture(game, level), axis=-1).sum())

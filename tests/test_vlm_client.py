@@ -87,9 +87,8 @@ def test_retries_run_out_with_a_one_line_error():
 
 
 def test_client_errors_are_not_retried():
-    with FakeOpenAIServer(error(401, "bad key")) as server:
-        with pytest.raises(UserError, match="answered HTTP 401: bad key"):
-            ChatClient(endpoint(server)).complete(MESSAGES, temperature=1.0)
+    with FakeOpenAIServer(error(401, "bad key")) as server, pytest.raises(UserError, match="answered HTTP 401: bad key"):
+        ChatClient(endpoint(server)).complete(MESSAGES, temperature=1.0)
     assert server.count == 1
 
 

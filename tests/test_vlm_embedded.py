@@ -54,9 +54,8 @@ def test_cli_without_base_url_and_without_the_extra(monkeypatch, tmp_path):
 def test_embedded_model_refuses_vision_and_free_text():
     with pytest.raises(UserError, match="text-only"), open_model(ModelSpec(vision=True)):
         pass
-    with pytest.raises(UserError, match="needs schema-constrained replies"):
-        with open_model(ModelSpec(structured="none")):
-            pass
+    with pytest.raises(UserError, match="needs schema-constrained replies"), open_model(ModelSpec(structured="none")):
+        pass
 
 
 @pytest.mark.slow

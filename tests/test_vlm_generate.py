@@ -105,9 +105,9 @@ def test_schema_constrained_run_sends_the_grammar_and_parses_json(tmp_path):
 
 
 def test_run_stops_when_the_server_keeps_failing(tmp_path):
-    with FakeOpenAIServer(error(500, "boom")) as server:
-        with PoolWriter(tmp_path / "p.jsonl") as writer, pytest.raises(UserError, match="stopped answering: HTTP 500"):
-            generate_vlm_pool(writer, session_for(server), SETTINGS, target=5, max_attempts=50)
+    with (FakeOpenAIServer(error(500, "boom")) as server, PoolWriter(tmp_path / "p.jsonl") as writer,
+          pytest.raises(UserError, match="stopped answering: HTTP 500")):
+        generate_vlm_pool(writer, session_for(server), SETTINGS, target=5, max_attempts=50)
     log = read_records(default_log_path(tmp_path / "p.jsonl"))
     assert [r["reason"] for r in log] == ["request_failed"] * 3
 
@@ -132,9 +132,9 @@ def test_resume_refuses_other_settings(tmp_path):
 
 
 def test_concurrent_run_reaches_the_target_without_duplicates(tmp_path):
-    with FakeOpenAIServer(lambda n, b: Answer(text=level_reply_text(n), delay_s=0.05)) as server:
-        with PoolWriter(tmp_path / "p.jsonl") as writer:
-            generate_vlm_pool(writer, session_for(server, concurrency=3), SETTINGS, target=5, max_attempts=50)
+    with (FakeOpenAIServer(lambda n, b: Answer(text=level_reply_text(n), delay_s=0.05)) as server,
+          PoolWriter(tmp_path / "p.jsonl") as writer):
+        generate_vlm_pool(writer, session_for(server, concurrency=3), SETTINGS, target=5, max_attempts=50)
     log = read_records(default_log_path(tmp_path / "p.jsonl"))
     attempts = [r["attempt"] for r in log]
     assert sorted(attempts) == list(range(len(attempts)))

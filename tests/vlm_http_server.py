@@ -19,7 +19,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
-from typing import Any
+from typing import Any, Self
 
 
 @dataclasses.dataclass
@@ -150,7 +150,7 @@ class FakeOpenAIServer:
         with self.lock:
             self.script.extend(behaviours)
 
-    def __enter__(self) -> FakeOpenAIServer:
+    def __enter__(self) -> Self:
         self.thread.start()
         return self
 

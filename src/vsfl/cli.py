@@ -31,7 +31,7 @@ app.add_typer(bench_app, name="bench")
 
 
 def _register_commands() -> None:
-    import vsfl.commands as commands
+    from vsfl import commands
 
     for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
         module = importlib.import_module(f"vsfl.commands.{info.name}")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import signal
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import typer
 
@@ -145,7 +145,7 @@ class _Progress:
         )  # fmt: skip
         self.task = self.progress.add_task("generate", total=target, completed=already, info="")
 
-    def __enter__(self) -> _Progress:
+    def __enter__(self) -> Self:
         self.progress.__enter__()
         return self
 

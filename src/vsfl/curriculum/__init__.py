@@ -15,15 +15,15 @@ from vsfl.curriculum.registry import CONFIG_TYPES, METHODS, POOL_METHODS, defaul
 from vsfl.curriculum.types import Callbacks, Curriculum, LevelScores
 
 __all__ = [
-    "ACCELConfig",
     "CONFIG_TYPES",
+    "METHODS",
+    "POOL_METHODS",
+    "ACCELConfig",
     "Callbacks",
     "Curriculum",
     "DRConfig",
     "LevelScores",
-    "METHODS",
     "PLRConfig",
-    "POOL_METHODS",
     "SFLConfig",
     "VSFLConfig",
     "default_config",

@@ -116,7 +116,7 @@ def bench_env(batch: int, decisions: int, repeats: int, seed: int = 0) -> Measur
             state, frames = carry
             k_act, k_step = jax.random.split(key)
             action = jax.random.randint(k_act, (), 0, C.NUM_ACTIONS)
-            obs, new_state, _, term, trunc, info = E.step(k_step, state, action, params)
+            _obs, new_state, _, term, trunc, _info = E.step(k_step, state, action, params)
             ran = new_state.frame - state.frame
             _, reset_state = E.reset_to_level(k_step, level, params)
             done = term | trunc
@@ -136,7 +136,7 @@ def bench_env(batch: int, decisions: int, repeats: int, seed: int = 0) -> Measur
     else:
         run = jax.jit(jax.vmap(frames_of_rollout))
     start = time.perf_counter()
-    states, frames = jax.block_until_ready(run(keys, states))
+    states, _frames = jax.block_until_ready(run(keys, states))
     compile_s = time.perf_counter() - start
     holder = {"s": states, "frames": [], "calls": 0}
     fresh_keys = jax.jit(lambda i: jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), i), batch))

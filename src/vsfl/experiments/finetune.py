@@ -208,10 +208,10 @@ def make_program(spec: FinetuneSpec, levels: LevelSet) -> Program:
         if spec.mode == "single":
             train_levels = jax.tree.map(lambda x: jnp.broadcast_to(x, (config.num_envs,) + x.shape),
                                         state.curriculum_state)
-            runner, scores, metrics = rollout_and_score(state.runner, rollout_key, train_levels, True)
+            runner, _scores, metrics = rollout_and_score(state.runner, rollout_key, train_levels, True)
         else:
             train_levels = jax.vmap(source)(jax.random.split(level_key, config.num_envs))
-            runner, scores, metrics = rollout_and_score(state.runner, rollout_key, train_levels, True, resample=source)
+            runner, _scores, metrics = rollout_and_score(state.runner, rollout_key, train_levels, True, resample=source)
         return TrainState(runner=runner, curriculum_state=state.curriculum_state, key=key), metrics
 
     return Program(config=config, lanes=lanes, initial_state=initial_state, step=step)
@@ -243,7 +243,7 @@ class FinetuneEvalHook:
         self.last = iteration
         success = self.evaluator(state.runner.params, jax.random.fold_in(jax.random.PRNGKey(0), iteration))
         if self.mode == "multi":
-            (name, rates), = success.items()
+            (_name, rates), = success.items()
             split = {part: rates[:, [i for i, s in enumerate(self.set_of) if s == part]]
                      for part in dict.fromkeys(self.set_of)}
             success = {"finetune": rates, **(split if len(split) > 1 else {})}

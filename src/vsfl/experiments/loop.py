@@ -125,7 +125,7 @@ def chunk_function(program: Program, devices: int):
     def run(state, start):
         split = jax.tree.map(lambda x: x.reshape((devices, x.shape[0] // devices) + x.shape[1:]), state)
         state, metrics = sharded(split, start)
-        merge = lambda x: x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])  # noqa: E731
+        merge = lambda x: x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])
         return jax.tree.map(merge, state), jax.tree.map(merge, metrics)
 
     return run
@@ -152,8 +152,14 @@ def metric_lines(metrics: dict[str, np.ndarray], lanes: Sequence[dict], start: i
 
 
 def _progress(enabled: bool, label: str):
-    from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                               TimeRemainingColumn)
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     return Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("train steps"),
                     TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"),
@@ -218,8 +224,7 @@ def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run
             state, metrics = run_chunk(state, jnp.asarray(done, jnp.int32))
             host = jax.device_get(metrics)
             elapsed = time.perf_counter() - started
-            for line in metric_lines(host, program.lanes, done):
-                log.write(json.dumps(line) + "\n")
+            log.writelines(json.dumps(line) + "\n" for line in metric_lines(host, program.lanes, done))
             log.flush()
             done += config.iterations_per_chunk
             chunks_run += 1

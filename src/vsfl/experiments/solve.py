@@ -56,7 +56,7 @@ def search_solution(level: Level, max_clicks: int = 2, batch_size: int = 1024,
         best: tuple[float, list, PlanResult] | None = None
         batch: list = []
 
-        def flush():
+        def flush(batch: list) -> None:
             nonlocal best, tried
             if not batch:
                 return
@@ -71,8 +71,8 @@ def search_solution(level: Level, max_clicks: int = 2, batch_size: int = 1024,
         for plan in candidate_plans(level, clicks):
             batch.append(plan)
             if len(batch) == batch_size:
-                flush()
-        flush()
+                flush(batch)
+        flush(batch)
         if best is not None:
             _, plan, result = best
             return Solution(plan, result, simulate_plan_pymunk(level, plan), tried)

@@ -9,7 +9,7 @@ reference (any level). ``reset(options={"level": Level})`` switches level.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import jax
@@ -24,7 +24,7 @@ from vsfl.game.pymunk_env import PymunkEnv
 
 
 class VsflEnv(gym.Env):
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
 
     def __init__(self, level: Level, backend: str = "jax", render_mode: str | None = None,
                  params: E.EnvParams | None = None):

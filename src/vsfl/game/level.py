@@ -136,7 +136,7 @@ class Level:
                 raise LevelFormatError(f"{key}: missing (a level needs 'block' and 'ball')")
         unknown = set(config) - {"block", "ball", "eli", "dynamic", "joint", "spring", "name"}
         if unknown:
-            raise LevelFormatError(f"{sorted(unknown)[0]}: unknown field")
+            raise LevelFormatError(f"{min(unknown)}: unknown field")
         raw_blocks = _sequence(config["block"], "block")
         blocks: list[Block] = []
         per_block_eli: list[int] = []
@@ -251,7 +251,7 @@ class Level:
     def validate(self) -> list[LevelProblem]:
         """Every problem that makes this level invalid; empty when it is valid."""
         problems: list[LevelProblem] = []
-        add = lambda field, message: problems.append(LevelProblem(field, message))  # noqa: E731
+        add = lambda field, message: problems.append(LevelProblem(field, message))
         n_blocks, n_balls, n_objects = len(self.blocks), len(self.balls), self.num_objects
         if n_balls == 0:
             add("ball", "a level needs at least one ball")

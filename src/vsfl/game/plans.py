@@ -117,7 +117,7 @@ STEP_FRAMES = 24
 """Frames the JAX plan simulator runs per step; a scene stops early at its next event."""
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _batch_runner(max_frames: int, fps: int, solver_iterations: int, contact_slots: int):
     """`_simulate_batch` for these settings, jitted and split over all local devices."""
     return device_parallel(functools.partial(

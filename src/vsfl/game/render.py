@@ -417,7 +417,7 @@ class Frame:
         if isinstance(value, Mapping):
             unknown = set(value) - {"balls", "removed", "blocks", "caption"}
             if unknown:
-                raise ValueError(f"frame: unknown key {sorted(unknown)[0]!r}")
+                raise ValueError(f"frame: unknown key {min(unknown)!r}")
             return cls(
                 balls=None if value.get("balls") is None else tuple(tuple(b) for b in value["balls"]),
                 removed=frozenset(int(i) for i in value.get("removed", ())),

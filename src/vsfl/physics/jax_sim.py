@@ -390,7 +390,7 @@ def _chunked(fn, args, lanes: int):
     return jax.tree.map(join, out)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _batchable_frames(static: tuple, max_frames: int):
     """A custom-vmap `run_frames` for the given static solver settings and frame count."""
     iterations, substeps, slots, persistence = static

@@ -133,7 +133,7 @@ class PymunkGame:
         removed body in the current order, or -1."""
         px, py = float(point[0]), float(point[1])
         for i, body in enumerate(self.space.bodies[: -self.num_balls]):
-            shape = list(body.shapes)[0]
+            shape = next(iter(body.shapes))
             x, y = body.position
             x1, x2 = x + shape.a[0], x + shape.b[0]
             y1, y2 = y + shape.a[1], y + shape.b[1]
@@ -198,7 +198,7 @@ class PymunkGame:
 
     def _row(self, body: pymunk.Body, idx: int) -> list[float]:
         x, y = body.position
-        shape = list(body.shapes)[0]
+        shape = next(iter(body.shapes))
         if self.is_block[idx]:
             angle = body.angle
             ax, ay, bx, by = shape.a[0], shape.a[1], shape.b[0], shape.b[1]

@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Callable
+from typing import ClassVar
 
 import numpy as np
 
@@ -57,7 +58,7 @@ def make_env_class():
     class IPhyreOnTheFly(gym.Env):
         """I-PHYRE's on-the-fly RL environment (module docstring)."""
 
-        metadata = {"render_modes": []}
+        metadata: ClassVar[dict] = {"render_modes": []}
 
         def __init__(self, game: str = GAME_NAME, fps: int = BASELINE_FPS, max_steps: int = BASELINE_MAX_STEPS,
                      reward_scale: float = 0.001):
@@ -141,7 +142,7 @@ def measure_baseline(config: PPOConfig | None = None, iterations: int = 3, proce
     """Per-phase speed of the baseline: one warm-up iteration, then `iterations` timed ones."""
     config = config or PPOConfig()
     model, timers = make_baseline(config, processes=processes, threads=threads)
-    log(f"baseline: SB3 PPO, {config.num_envs} envs ({'%d processes' % processes if processes else 'in-process'})")
+    log(f"baseline: SB3 PPO, {config.num_envs} envs ({f'{processes} processes' if processes else 'in-process'})")
     model.learn(total_timesteps=config.batch_size)  # warm-up iteration
     for values in timers.values():
         values.clear()

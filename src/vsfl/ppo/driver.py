@@ -136,8 +136,8 @@ def run_training(trainer: Trainer, run_dir: str | Path, seeds: Sequence[int] = (
     with _progress(progress) as bar, open(run_dir / METRICS_FILE, "a") as log:
         task = bar.add_task("train", total=config.num_iterations * config.batch_size,
                             completed=done_iterations * config.batch_size, rate="")
-        chunks_run = 0
         for index in range(first_chunk, len(lengths)):
+            chunks_run = index - first_chunk + 1  # chunks of this call, this one included
             length = lengths[index]
             started = time.perf_counter()
             state, metrics = seeds_chunk_function(trainer, length)(state)
@@ -146,7 +146,6 @@ def run_training(trainer: Trainer, run_dir: str | Path, seeds: Sequence[int] = (
             log.writelines(json.dumps(line) + "\n" for line in metric_lines(host, seeds))
             log.flush()
             iteration = int(np.asarray(host["charts/train_iterations"])[0, -1])
-            chunks_run += 1
             last = index == len(lengths) - 1 or (stop_after_chunks is not None and chunks_run >= stop_after_chunks)
             if last or chunks_run % checkpoint_every == 0:
                 checkpoint.save_checkpoint(run_dir, iteration, state, config, run_info)

@@ -73,7 +73,7 @@ class _Compiler:
 
     def visit(self, schema: Any, name: str) -> str:
         if not isinstance(schema, dict):
-            raise ValueError(f"{name}: unsupported schema {schema!r}")
+            raise ValueError(f"{name}: unsupported schema {schema!r}")  # noqa: TRY004 -- callers catch ValueError
         if "enum" in schema:
             return "(" + " | ".join(_literal(json.dumps(value)) for value in schema["enum"]) + ")"
         kind = schema.get("type")

@@ -24,7 +24,7 @@ import json
 import os
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 from vsfl.errors import UserError
 from vsfl.game.level import Level, LevelFormatError
@@ -265,7 +265,7 @@ class PoolWriter:
             if not handle.closed:
                 handle.close()
 
-    def __enter__(self) -> PoolWriter:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -198,7 +198,7 @@ def generate_vlm_pool(
                 results.put((attempt, seed, reply, None))
             except RequestFailed as failure:
                 results.put((attempt, seed, None, failure))
-            except BaseException as exc:  # UserError and bugs: hand them to the main thread
+            except BaseException as exc:  # noqa: BLE001 -- UserError and bugs: hand them to the main thread
                 results.put((attempt, seed, None, exc))
 
     workers = [threading.Thread(target=work, daemon=True, name=f"vlm-{i}") for i in range(endpoint.concurrency)]
