@@ -148,7 +148,8 @@ def generate_vlm_pool(
     on_record: OnRecord | None = None,
 ) -> PoolStats:
     """Make attempts until `writer` holds `target` levels or its log holds `max_attempts`
-    attempts; return the log's stats.
+    attempts; return the log's stats. Replies already in flight when the target is reached are
+    still recorded, so the pool may end with up to `concurrency - 1` levels beyond `target`.
 
     Raises `UserError` when the server stops answering (`CONSECUTIVE_FAILURES_TO_ABORT`
     failed attempts in a row) or answers something retrying cannot fix; every record written
