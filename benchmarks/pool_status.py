@@ -13,8 +13,27 @@ import sys
 from collections import Counter
 from datetime import datetime, timedelta
 
-with open(sys.argv[1]) as log:
-    recs = [json.loads(line) for line in log if line.strip()]
+if len(sys.argv) != 2:
+    sys.exit("usage: python benchmarks/pool_status.py LOG.jsonl")
+try:
+    with open(sys.argv[1]) as log:
+        lines = log.read().splitlines()
+except OSError as exc:
+    sys.exit(f"pool_status: cannot read {sys.argv[1]}: {exc.strerror}")
+recs = []
+for number, line in enumerate(lines, start=1):
+    if not line.strip():
+        continue
+    try:
+        recs.append(json.loads(line))
+    except json.JSONDecodeError as exc:
+        sys.exit(f"pool_status: {sys.argv[1]}, line {number}: not a JSON record ({exc.msg})")
+if not recs:
+    sys.exit(f"pool_status: {sys.argv[1]} holds no attempt records")
+missing = next(((n, k) for n, r in enumerate(recs, 1) for k in ("status", "reason", "created_at")
+                if not isinstance(r, dict) or k not in r), None)
+if missing:
+    sys.exit(f"pool_status: {sys.argv[1]}, record {missing[0]}: no {missing[1]!r} field (not a generation log?)")
 acc = [r for r in recs if r["status"] == "accepted"]
 rej = Counter(r["reason"] for r in recs if r["status"] != "accepted")
 times = sorted(datetime.fromisoformat(r["created_at"]) for r in recs)

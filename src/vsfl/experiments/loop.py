@@ -37,6 +37,7 @@ import numpy as np
 from vsfl.errors import UserError
 from vsfl.ppo import checkpoint
 from vsfl.ppo.config import PPOConfig
+from vsfl.ppo.driver import training_progress
 from vsfl.ppo.train import TrainState
 
 METRICS_FILE = "metrics.jsonl"
@@ -151,21 +152,6 @@ def metric_lines(metrics: dict[str, np.ndarray], lanes: Sequence[dict], start: i
     return lines
 
 
-def _progress(enabled: bool, label: str):
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    return Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("train steps"),
-                    TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"),
-                    TimeRemainingColumn(), disable=not enabled, transient=False)
-
-
 def progress_of(state: TrainState) -> dict[str, list[int]]:
     """Per-lane step counters of a state (host ints)."""
     runner = jax.device_get(state.runner)
@@ -216,7 +202,7 @@ def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run
     budget = config.num_iterations * config.batch_size * lanes
     finished = min(progress_of(state)["train_iterations"]) >= config.num_iterations
     chunks_run = 0
-    with _progress(progress, label) as bar, open(run_dir / METRICS_FILE, "a") as log:
+    with training_progress(progress, label) as bar, open(run_dir / METRICS_FILE, "a") as log:
         trained = sum(progress_of(state)["train_steps"])
         task = bar.add_task(label, total=budget, completed=trained, rate="")
         while not finished and (stop_after_chunks is None or chunks_run < stop_after_chunks):

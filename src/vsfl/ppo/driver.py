@@ -77,7 +77,9 @@ def _truncate_metrics(path: Path, last_iteration: int) -> None:
     path.write_text("".join(k + "\n" for k in kept))
 
 
-def _progress(enabled: bool):
+def training_progress(enabled: bool, label: str = "train"):
+    """The rich progress bar of a training run: training steps done of the total, steps/s (the
+    task's `rate` field), elapsed time and ETA. `enabled=False` draws nothing."""
     from rich.progress import (
         BarColumn,
         MofNCompleteColumn,
@@ -87,9 +89,9 @@ def _progress(enabled: bool):
         TimeRemainingColumn,
     )
 
-    return Progress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(), TextColumn("steps"),
-                    TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-                    disable=not enabled, transient=False)
+    return Progress(TextColumn(f"[bold]{label}"), BarColumn(), MofNCompleteColumn(), TextColumn("train steps"),
+                    TextColumn("{task.fields[rate]}"), TimeElapsedColumn(), TextColumn("ETA"),
+                    TimeRemainingColumn(), disable=not enabled, transient=False)
 
 
 def run_training(trainer: Trainer, run_dir: str | Path, seeds: Sequence[int] = (0,), *, resume: bool = False,
@@ -133,7 +135,7 @@ def run_training(trainer: Trainer, run_dir: str | Path, seeds: Sequence[int] = (
                         f"{config.iterations_per_chunk}")
     lengths = config.chunk_lengths()
     first_chunk = done_iterations // config.iterations_per_chunk
-    with _progress(progress) as bar, open(run_dir / METRICS_FILE, "a") as log:
+    with training_progress(progress) as bar, open(run_dir / METRICS_FILE, "a") as log:
         task = bar.add_task("train", total=config.num_iterations * config.batch_size,
                             completed=done_iterations * config.batch_size, rate="")
         for index in range(first_chunk, len(lengths)):

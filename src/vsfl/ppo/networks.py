@@ -31,7 +31,7 @@ actor's head, 1 on the critic's head, zero biases.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import flax.linen as nn
 import jax
@@ -65,6 +65,46 @@ def split_observation(obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     return objects, actions
 
 
+@dataclasses.dataclass(frozen=True)
+class _Encoder:
+    """Two dense layers, each followed by the activation: [..., in] -> [..., embed]."""
+
+    act: Callable
+    first: nn.Dense
+    second: nn.Dense
+
+    def __call__(self, x: jnp.ndarray) -> jnp.ndarray:
+        return self.act(self.second(self.act(self.first(x))))
+
+
+def _encode_at_once(objects_encoder: _Encoder, action_encoder: _Encoder, objects, actions):
+    """(sum-pooled [..., E], max-pooled [..., E], action encodings in slot order [..., 7 E]), each
+    encoder applied to all rows in one product. Rows that are all zero are left out of the
+    pools; a scene with none pools to zeros."""
+    present = jnp.any(objects != 0.0, axis=-1, keepdims=True)  # [..., 12, 1]
+    h = objects_encoder(objects)
+    pooled_sum = jnp.sum(jnp.where(present, h, 0.0), axis=-2)
+    pooled_max = jnp.max(jnp.where(present, h, -jnp.inf), axis=-2)
+    pooled_max = jnp.where(jnp.any(present, axis=-2), pooled_max, 0.0)
+    a = action_encoder(actions)
+    return pooled_sum, pooled_max, a.reshape(a.shape[:-2] + (a.shape[-2] * a.shape[-1],))
+
+
+def _encode_row_by_row(objects_encoder: _Encoder, action_encoder: _Encoder, objects, actions):
+    """The same as `_encode_at_once`, with the encoders applied to one row (slot) at a time."""
+    pooled_sum, pooled_max, any_present = 0.0, -jnp.inf, False
+    for row in range(objects.shape[-2]):
+        features = objects[..., row, :]
+        present = jnp.any(features != 0.0, axis=-1, keepdims=True)  # [..., 1]
+        h = objects_encoder(features)
+        pooled_sum = pooled_sum + jnp.where(present, h, 0.0)
+        pooled_max = jnp.maximum(pooled_max, jnp.where(present, h, -jnp.inf))
+        any_present = jnp.logical_or(any_present, present)
+    pooled_max = jnp.where(any_present, pooled_max, 0.0)
+    a = jnp.concatenate([action_encoder(actions[..., slot, :]) for slot in range(actions.shape[-2])], axis=-1)
+    return pooled_sum, pooled_max, a
+
+
 class Tower(nn.Module):
     """One network of Appendix C: obs [..., 122] -> [..., outputs]."""
 
@@ -83,33 +123,13 @@ class Tower(nn.Module):
         hidden_gain = float(np.sqrt(2.0))
         objects, actions = split_observation(obs)
 
-        # OBJECTS: one encoder (the same two layers) applied to every row, pooled over the rows.
-        object_1 = _dense(self.object_hidden, hidden_gain, "object_1")
-        object_2 = _dense(self.object_embed, hidden_gain, "object_2")
-        action_1 = _dense(self.action_hidden, hidden_gain, "action_1")
-        action_2 = _dense(self.action_embed, hidden_gain, "action_2")
-        samples = int(np.prod(obs.shape[:-1]))
-        if samples >= ROW_BY_ROW_MIN_SAMPLES:
-            pooled_sum, pooled_max, any_present = 0.0, -jnp.inf, False
-            for row in range(MAX_OBJECTS):
-                features = objects[..., row, :]
-                present = jnp.any(features != 0.0, axis=-1, keepdims=True)  # [..., 1]
-                h = act(object_2(act(object_1(features))))
-                pooled_sum = pooled_sum + jnp.where(present, h, 0.0)
-                pooled_max = jnp.maximum(pooled_max, jnp.where(present, h, -jnp.inf))
-                any_present = jnp.logical_or(any_present, present)
-            # ACTIONS: one encoder per action slot, outputs kept in action order.
-            a = jnp.concatenate([act(action_2(act(action_1(actions[..., slot, :])))) for slot in range(NUM_ACTIONS)],
-                                axis=-1)
-        else:
-            present = jnp.any(objects != 0.0, axis=-1, keepdims=True)  # [..., 12, 1]
-            h = act(object_2(act(object_1(objects))))
-            pooled_sum = jnp.sum(jnp.where(present, h, 0.0), axis=-2)
-            pooled_max = jnp.max(jnp.where(present, h, -jnp.inf), axis=-2)
-            any_present = jnp.any(present, axis=-2)
-            a = act(action_2(act(action_1(actions))))
-            a = a.reshape(a.shape[:-2] + (NUM_ACTIONS * self.action_embed,))
-        pooled_max = jnp.where(any_present, pooled_max, 0.0)
+        # One object encoder shared by the 12 rows, one action encoder shared by the 7 slots.
+        object_encoder = _Encoder(act, _dense(self.object_hidden, hidden_gain, "object_1"),
+                                  _dense(self.object_embed, hidden_gain, "object_2"))
+        action_encoder = _Encoder(act, _dense(self.action_hidden, hidden_gain, "action_1"),
+                                  _dense(self.action_embed, hidden_gain, "action_2"))
+        encode = _encode_row_by_row if int(np.prod(obs.shape[:-1])) >= ROW_BY_ROW_MIN_SAMPLES else _encode_at_once
+        pooled_sum, pooled_max, a = encode(object_encoder, action_encoder, objects, actions)
 
         x = jnp.concatenate([pooled_sum, pooled_max, a], axis=-1)
         for i, width in enumerate(self.mlp_hidden):
