@@ -9,11 +9,20 @@ import pytest
 
 from vsfl import constants as C
 from vsfl.game.level import Level
-from vsfl.physics import jax_sim
+from vsfl.physics import jax_sim, native
 from vsfl.physics.pymunk_backend import PymunkGame
 
 DT = 1.0 / 60
 G = C.GRAVITY[1]
+
+
+@pytest.fixture(autouse=True, params=["xla", "native"])
+def kernel(request, monkeypatch):
+    """Every test here runs on both implementations of the frames (jax_sim's module docstring)."""
+    if request.param == "native" and not native.available():
+        pytest.skip("the native kernel cannot be built here (no C++ compiler)")
+    monkeypatch.setenv(jax_sim.KERNEL_ENV, request.param)
+    return request.param
 
 
 def scene_of(blocks, radius):

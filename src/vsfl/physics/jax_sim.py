@@ -28,18 +28,27 @@ vector loops instead of many small reductions.
 Parameters that are traced (dt, gravity, friction...) live in `PhysicsParams`; those that fix
 loop counts (`solver_iterations`, `substeps`, `contact_slots`) are static fields.
 
+Two kernels compute the same steps (`PhysicsParams.kernel`): "xla", the pure-JAX code below,
+for any backend; and "native", `vsfl.physics.native`, an XLA FFI custom call for the CPU that
+follows it operation for operation and keeps each group of scenes in registers across frames.
+"auto" (the default) takes "native" on the CPU when it can be built, else "xla"; the
+environment variable `VSFL_PHYSICS_KERNEL` overrides "auto".
+
 Units: pixels, seconds; y points down.
 """
 
 from __future__ import annotations
 
 import functools
+import math
+import os
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
 from vsfl import constants as C
+from vsfl.physics import native
 
 NEVER_TOUCHED = 1 << 20
 """`PhysicsState.age` of a block the ball has not touched (or not for long)."""
@@ -69,6 +78,28 @@ class PhysicsParams:
     """Most contacts solved in one step: the touching blocks of lowest index. The ball rarely
     touches three blocks at once; 2 agreed with pymunk on every case of `vsfl bench parity`."""
     persistence: int = struct.field(pytree_node=False, default=C.COLLISION_PERSISTENCE)
+    kernel: str = struct.field(pytree_node=False, default="auto")
+    """"auto", "xla" or "native": which implementation runs the frames (module docstring)."""
+
+
+KERNELS = ("auto", "xla", "native")
+KERNEL_ENV = "VSFL_PHYSICS_KERNEL"
+
+
+def resolve_kernel(requested: str = "auto") -> str:
+    """The kernel that `requested` ("auto", "xla", "native") runs on the default backend.
+
+    "auto" is replaced by `$VSFL_PHYSICS_KERNEL` when set, then means "native" on the CPU if
+    the native kernel builds, else "xla". Raises ValueError for an unknown name.
+    """
+    if requested == "auto":
+        requested = os.environ.get(KERNEL_ENV, "auto").strip().lower() or "auto"
+    if requested not in KERNELS:
+        raise ValueError(f"unknown physics kernel {requested!r} (from {KERNEL_ENV} or PhysicsParams.kernel); "
+                         f"choose one of {', '.join(KERNELS)}")
+    if requested == "auto":
+        return "native" if jax.default_backend() == "cpu" and native.available() else "xla"
+    return requested
 
 
 @struct.dataclass
@@ -344,8 +375,57 @@ into chunks that each run all their frames before the next chunk starts, so a ch
 stays in cache (XLA:CPU streams every fused operation through memory)."""
 
 
+def _frames_native(state, scene, params, max_frames, frame_budget, floor_y):
+    """`_frames_lanes` by the native CPU kernel: the lane axes are flattened into one."""
+    lane_shape = jnp.shape(state.angle)
+    n_lanes = math.prod(lane_shape)
+    n_blocks = state.normal_impulse.shape[0]
+
+    def flat(x, lead=()):
+        x = jnp.asarray(x)
+        return jnp.broadcast_to(x, lead + lane_shape).reshape(lead + (n_lanes,))
+
+    f32 = jnp.float32
+    ball = jnp.stack([
+        flat(state.position[0]), flat(state.position[1]), flat(state.velocity[0]), flat(state.velocity[1]),
+        flat(state.angle), flat(state.angular_velocity),
+        flat(state.bias_velocity[0]), flat(state.bias_velocity[1]), flat(state.bias_angular_velocity),
+    ]).astype(f32)
+    lanes_scene = _scene_lanes(scene.block_a, scene.block_b, scene.ball_radius)
+    scene_rows = jnp.stack([
+        flat(lanes_scene.ax, (n_blocks,)), flat(lanes_scene.ay, (n_blocks,)),
+        flat(lanes_scene.dx, (n_blocks,)), flat(lanes_scene.dy, (n_blocks,)),
+        flat(lanes_scene.inv_length_sq, (n_blocks,)),
+    ]).astype(f32)
+    dt = jnp.asarray(params.dt, f32) / params.substeps
+    param_rows = jnp.stack([
+        flat(dt), flat(params.gravity_x), flat(params.gravity_y), flat(params.friction), flat(params.elasticity),
+        flat(params.ball_mass), flat(params.block_radius), flat(params.collision_slop), flat(params.collision_bias),
+    ]).astype(f32)
+    settings = (max_frames, params.substeps, params.solver_iterations, params.contact_slots,
+                params.persistence, NEVER_TOUCHED)
+    ball, jn, jt, age, frames_run = native.run_lanes(
+        settings, ball,
+        flat(state.normal_impulse, (n_blocks,)).astype(f32), flat(state.tangent_impulse, (n_blocks,)).astype(f32),
+        flat(state.age, (n_blocks,)).astype(jnp.int32), flat(state.block_active, (n_blocks,)).astype(jnp.int32),
+        scene_rows, flat(scene.ball_radius).astype(f32), param_rows,
+        flat(frame_budget).astype(jnp.int32), flat(floor_y).astype(f32),
+    )
+    ball = ball.reshape((native.BALL_FIELDS,) + lane_shape)
+    blocks = (n_blocks,) + lane_shape
+    out = PhysicsState(
+        position=ball[0:2], velocity=ball[2:4], angle=ball[4], angular_velocity=ball[5],
+        bias_velocity=ball[6:8], bias_angular_velocity=ball[8],
+        normal_impulse=jn.reshape(blocks), tangent_impulse=jt.reshape(blocks), age=age.reshape(blocks),
+        block_active=jnp.broadcast_to(state.block_active, blocks),
+    )
+    return out, frames_run.reshape(lane_shape)
+
+
 def _frames_lanes(state, scene, params, max_frames, frame_budget, floor_y):
     """Run up to `max_frames` frames on leaves with trailing lane axes; see `run_frames`."""
+    if params.kernel == "native":
+        return _frames_native(state, scene, params, max_frames, frame_budget, floor_y)
     lanes = _to_lanes(state)
     scene_lanes = _scene_lanes(scene.block_a, scene.block_b, scene.ball_radius)
     dt = jnp.float32(params.dt) / params.substeps
@@ -393,11 +473,11 @@ def _chunked(fn, args, lanes: int):
 @functools.cache
 def _batchable_frames(static: tuple, max_frames: int):
     """A custom-vmap `run_frames` for the given static solver settings and frame count."""
-    iterations, substeps, slots, persistence = static
+    iterations, substeps, slots, persistence, kernel = static
 
     def with_static(params):
         return params.replace(solver_iterations=iterations, substeps=substeps, contact_slots=slots,
-                              persistence=persistence)
+                              persistence=persistence, kernel=kernel)
 
     @jax.custom_batching.custom_vmap
     def frames(state, scene, params, frame_budget, floor_y):
@@ -419,7 +499,7 @@ def _batchable_frames(static: tuple, max_frames: int):
         def run(state, scene, params, frame_budget, floor_y):
             return _frames_lanes(state, scene, with_static(params), max_frames, frame_budget, floor_y)
 
-        out = _chunked(run, args, axis_size)
+        out = run(*args) if kernel == "native" else _chunked(run, args, axis_size)
         out = jax.tree.map(lambda x: jnp.moveaxis(x, -1, 0), out)
         return out, jax.tree.map(lambda _: True, out)
 
@@ -443,7 +523,8 @@ def run_frames(
     not meaningful (a stopped scene's episode is over). Returns the state and the number of
     frames run (int32).
     """
-    static = (params.solver_iterations, params.substeps, params.contact_slots, params.persistence)
+    static = (params.solver_iterations, params.substeps, params.contact_slots, params.persistence,
+              resolve_kernel(params.kernel))
     budget = jnp.asarray(max_frames if frame_budget is None else frame_budget, jnp.int32)
     floor = jnp.asarray(jnp.inf if floor_y is None else floor_y, jnp.float32)
     return _batchable_frames(static, int(max_frames))(state, scene, params, budget, floor)

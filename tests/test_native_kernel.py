@@ -1,0 +1,126 @@
+"""The native CPU kernel (vsfl.physics.native) against the pure-JAX kernel it reimplements."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vsfl.game import env as E
+from vsfl.game.builtin import iphyre_fast_games, template
+from vsfl.game.level_arrays import stack
+from vsfl.generators.random_offsets import make_random_generator
+from vsfl.physics import jax_sim, native
+
+pytestmark = pytest.mark.skipif(not native.available(), reason="the native kernel cannot be built here")
+
+CHUNK = 24  # one decision of the env
+
+
+def scenes(n_random: int, seed: int = 0):
+    """Random template variations and the single-ball static I-PHYRE games, with random
+    eliminations so balls roll, collide, bounce and fall."""
+    generate = jax.jit(jax.vmap(make_random_generator(template())))
+    random_levels = generate(jax.random.split(jax.random.PRNGKey(seed), n_random))
+    games = stack(list(iphyre_fast_games().values()))
+    levels = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), random_levels, games)
+    n = levels.ball.shape[0]
+    rng = np.random.default_rng(seed)
+    remove = np.where(rng.random((n, 2)) < 0.5, rng.integers(0, levels.block_exists.shape[1], (n, 2)), -1)
+
+    def init(level, rm):
+        state = jax_sim.initial_state(level.ball[:2], level.block_exists)
+        return jax_sim.eliminate(jax_sim.eliminate(state, rm[0]), rm[1])
+
+    return levels, jax.vmap(init)(levels, jnp.asarray(remove))
+
+
+def trajectories(levels, state, params, chunks: int, floor_y=None):
+    run = jax.jit(jax.vmap(lambda s, lv: jax_sim.run_frames(s, E.scene_of(lv), params, CHUNK, floor_y=floor_y)))
+    positions, ran = [], []
+    for _ in range(chunks):
+        state, frames = run(state, levels)
+        positions.append(np.asarray(state.position))
+        ran.append(np.asarray(frames))
+    return np.stack(positions), np.stack(ran), state
+
+
+@pytest.mark.parametrize(
+    "settings",
+    [{}, {"substeps": 2}, {"contact_slots": 1}, {"contact_slots": 3, "solver_iterations": 5}],
+    ids=["defaults", "substeps2", "slots1", "slots3-iter5"],
+)
+def test_native_follows_the_xla_kernel_over_whole_episodes(settings):
+    levels, state = scenes(120)
+    out = {}
+    for kernel in ("xla", "native"):
+        params = jax_sim.PhysicsParams(kernel=kernel, **settings)
+        out[kernel] = trajectories(levels, state, params, chunks=900 // CHUNK + 1, floor_y=600.0)
+    (pos_x, ran_x, end_x), (pos_n, ran_n, end_n) = out["xla"], out["native"]
+    moved = np.abs(pos_x[-1] - pos_x[0]).max()
+    assert moved > 100.0  # the scenes are not trivially at rest
+    # The two compute the same float32 operations, but XLA may round a few differently (it
+    # fuses and vectorises on its own). Differences stay at rounding level, except in the rare
+    # scene where a grazing contact starts one step apart and the paths drift a little.
+    lane_dev = np.abs(pos_x - pos_n).max(axis=(0, 2))
+    assert np.quantile(lane_dev, 0.95) < 0.01
+    assert lane_dev.max() < 1.0
+    np.testing.assert_array_equal(ran_x, ran_n)  # same frames run: same outcome, same stop
+    age_x, age_n = np.asarray(end_x.age), np.asarray(end_n.age)
+    assert np.mean(age_x != age_n) < 0.01
+    velocity_dev = np.abs(np.asarray(end_x.velocity) - np.asarray(end_n.velocity)).max(axis=1)
+    assert np.mean(velocity_dev < 1e-2) > 0.95
+
+
+def test_native_handles_any_batch_shape_and_a_partial_vector():
+    levels, state = scenes(19)  # 19 + 12 games = 31 scenes: one full group of 16 and a partial one
+    params = jax_sim.PhysicsParams(kernel="native")
+    flat, flat_ran = jax.jit(jax.vmap(lambda s, lv: jax_sim.run_frames(s, E.scene_of(lv), params, 60)))(state, levels)
+    one = jax.tree.map(lambda x: x[7], (state, levels))
+    single, single_ran = jax_sim.run_frames(one[0], E.scene_of(one[1]), params, 60)
+    np.testing.assert_array_equal(np.asarray(single.position), np.asarray(flat.position[7]))
+    assert int(single_ran) == int(flat_ran[7]) == 60
+    # Nested vmap (seeds x envs) folds both axes into the lanes and gives the same numbers.
+    cut = jax.tree.map(lambda x: x[:30].reshape((5, 6) + x.shape[1:]), (state, levels))
+    nested = jax.jit(jax.vmap(jax.vmap(lambda s, lv: jax_sim.run_frames(s, E.scene_of(lv), params, 60)[0])))(*cut)
+    np.testing.assert_array_equal(np.asarray(nested.position).reshape(30, 2), np.asarray(flat.position[:30]))
+    np.testing.assert_array_equal(np.asarray(nested.normal_impulse).reshape(30, -1), np.asarray(flat.normal_impulse[:30]))
+
+
+def test_native_frame_budget_matches_the_xla_kernel():
+    levels, state = scenes(20)
+    budget = jnp.asarray(np.random.default_rng(1).integers(0, 40, levels.ball.shape[0]), jnp.int32)
+    results = {}
+    for kernel in ("xla", "native"):
+        params = jax_sim.PhysicsParams(kernel=kernel)
+        fn = jax.jit(jax.vmap(lambda s, lv, b, p=params: jax_sim.run_frames(s, E.scene_of(lv), p, 40, b)))
+        results[kernel] = fn(state, levels, budget)
+    np.testing.assert_array_equal(np.asarray(results["native"][1]), np.asarray(budget))
+    np.testing.assert_array_equal(np.asarray(results["xla"][1]), np.asarray(results["native"][1]))
+    assert np.abs(np.asarray(results["xla"][0].position) - np.asarray(results["native"][0].position)).max() < 1e-3
+
+
+def test_unknown_kernel_names_are_refused(monkeypatch):
+    with pytest.raises(ValueError, match="unknown physics kernel 'gpu'.*auto, xla, native"):
+        jax_sim.resolve_kernel("gpu")
+    monkeypatch.setenv(jax_sim.KERNEL_ENV, "fast")
+    with pytest.raises(ValueError, match="unknown physics kernel 'fast'"):
+        jax_sim.resolve_kernel("auto")
+    monkeypatch.setenv(jax_sim.KERNEL_ENV, "xla")
+    assert jax_sim.resolve_kernel("auto") == "xla"
+    assert jax_sim.resolve_kernel("native") == "native"
+
+
+def test_a_missing_compiler_is_a_clear_error(monkeypatch, tmp_path):
+    monkeypatch.setenv("VSFL_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    with pytest.raises(native.NativeKernelError, match="cannot run the C\\+\\+ compiler .*no-such-compiler"):
+        native.build()
+    assert list((tmp_path / "kernels").iterdir()) == []  # no half-written library left behind
+
+
+def test_the_library_is_built_once_and_cached(monkeypatch, tmp_path):
+    monkeypatch.setenv("VSFL_CACHE_DIR", str(tmp_path))
+    path = native.build()
+    assert path.parent == tmp_path / "kernels" and path.exists()
+    stamp = path.stat().st_mtime_ns
+    assert native.build() == path and path.stat().st_mtime_ns == stamp
