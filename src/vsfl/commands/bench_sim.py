@@ -12,6 +12,8 @@ def bench_sim(
     batches: str = typer.Option("1,256,4096,16384", help="Comma-separated batch sizes."),
     repeats: int = typer.Option(5, min=1, help="Timed calls per figure (the median is reported)."),
     reference_seconds: float = typer.Option(5.0, min=0.5, help="Seconds to run each single-environment reference."),
+    kernels: str = typer.Option("", help="Comma-separated physics kernels to measure (native, xla); "
+                                "default: every kernel this machine can run."),
     json_out: Path = typer.Option(None, "--json", help="Also write the figures to this JSON file."),
 ) -> None:
     """Simulator and env throughput on the template vs the pymunk backend and iphyre's own env."""
@@ -27,11 +29,14 @@ def bench_sim(
         raise UserError(f"--batches: expected comma-separated integers, got {batches!r}") from None
     if any(b < 1 for b in sizes):
         raise UserError("--batches: sizes must be >= 1")
+    chosen = tuple(k.strip() for k in kernels.split(",") if k.strip()) or None
+    if chosen and any(k not in ("native", "xla") for k in chosen):
+        raise UserError(f"--kernels: expected native and/or xla, got {kernels!r}")
     console = Console()
     console.print(f"machine: {machine_description()}")
     with console.status("measuring...") as status:
         results = run_bench_sim(sizes, repeats, reference_seconds,
-                                log=lambda m: status.update(f"measured {m.name} batch {m.batch}"))
+                                log=lambda m: status.update(f"measured {m.name} batch {m.batch}"), kernels=chosen)
     reference = next(m for m in results if m.name.startswith("iphyre"))
     table = Table(title="vsfl bench sim (template, random actions)")
     for col in ("what", "batch", "rate", "sim s / wall s", "x iphyre", "compile s"):
@@ -58,8 +63,10 @@ def bench_parity(
     from rich.table import Table
 
     from vsfl.experiments.parity import run_parity
+    from vsfl.physics.jax_sim import resolve_kernel
 
     console = Console()
+    console.print(f"JAX physics kernel: {resolve_kernel()}")
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                   TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), console=console) as progress:
         def factory(family, total):

@@ -33,7 +33,7 @@ from vsfl.game import env as E
 from vsfl.game.builtin import TEMPLATE_NAME, template
 from vsfl.game.level_arrays import from_level
 from vsfl.game.pymunk_env import PymunkEnv, wrapper_observation
-from vsfl.physics import jax_sim
+from vsfl.physics import jax_sim, native
 from vsfl.physics.pymunk_backend import PymunkGame
 
 
@@ -67,9 +67,10 @@ def _template_batch(batch: int):
     return jax.tree.map(lambda x: jnp.broadcast_to(x, (batch,) + x.shape), level)
 
 
-def bench_physics(batch: int, frames_per_call: int, repeats: int, seed: int = 0) -> Measurement:
-    """JAX physics frames/s on `batch` template scenes."""
-    params = jax_sim.PhysicsParams()
+def bench_physics(batch: int, frames_per_call: int, repeats: int, seed: int = 0, kernel: str = "auto") -> Measurement:
+    """JAX physics frames/s on `batch` template scenes, with physics kernel `kernel`."""
+    kernel = jax_sim.resolve_kernel(kernel)
+    params = jax_sim.PhysicsParams(kernel=kernel)
     levels = _template_batch(batch)
     rng = np.random.default_rng(seed)
     # Remove each eliminable block (the ramp 0, the stopper 1) with probability 1/2 at the start,
@@ -103,12 +104,13 @@ def bench_physics(batch: int, frames_per_call: int, repeats: int, seed: int = 0)
         return holder["s"]
 
     rate, _ = _median_rate(call, batch * frames_per_call, repeats)
-    return Measurement("jax physics", batch, "frames", rate, rate / C.PHYSICS_FPS, compile_s)
+    return Measurement(f"jax physics ({kernel})", batch, "frames", rate, rate / C.PHYSICS_FPS, compile_s)
 
 
-def bench_env(batch: int, decisions: int, repeats: int, seed: int = 0) -> Measurement:
+def bench_env(batch: int, decisions: int, repeats: int, seed: int = 0, kernel: str = "auto") -> Measurement:
     """JAX env agent steps/s: `batch` envs, random actions, auto-reset to the template."""
-    params = E.EnvParams()
+    kernel = jax_sim.resolve_kernel(kernel)
+    params = E.EnvParams(kernel=kernel)
     level = from_level(template())
 
     def frames_of_rollout(key, state):
@@ -152,7 +154,7 @@ def bench_env(batch: int, decisions: int, repeats: int, seed: int = 0) -> Measur
     rate, _ = _median_rate(call, batch * decisions, repeats)
     sim_frames = float(np.mean([np.sum(np.asarray(f)) for f in holder["frames"]]))
     sim_seconds_per_decision = sim_frames / C.PHYSICS_FPS / (batch * decisions)
-    return Measurement("jax env", batch, "steps", rate, rate * sim_seconds_per_decision, compile_s)
+    return Measurement(f"jax env ({kernel})", batch, "steps", rate, rate * sim_seconds_per_decision, compile_s)
 
 
 def bench_pymunk_physics(seconds: float, seed: int = 0) -> Measurement:
@@ -242,9 +244,17 @@ def machine_description() -> str:
             f"{jax.default_backend()} device(s), jax {jax.__version__}, XLA:CPU concurrency scheduler {scheduler}")
 
 
+def available_kernels() -> tuple[str, ...]:
+    """The physics kernels this machine can run: native (when it builds) and xla."""
+    return ("native", "xla") if jax.default_backend() == "cpu" and native.available() else ("xla",)
+
+
 def run_bench_sim(batches=(1, 256, 4096, 16384), repeats: int = 5, reference_seconds: float = 5.0,
-                  physics_seconds_per_call: float = 0.3, decisions: int = 38, log=print) -> list[Measurement]:
-    """All measurements; `log` receives each as it is made."""
+                  physics_seconds_per_call: float = 0.3, decisions: int = 38, log=print,
+                  kernels: tuple[str, ...] | None = None) -> list[Measurement]:
+    """All measurements, the JAX ones once per kernel of `kernels` (default: all available);
+    `log` receives each as it is made."""
+    kernels = available_kernels() if kernels is None else kernels
     results = []
     reference = bench_iphyre(reference_seconds)
     log(reference)
@@ -252,14 +262,16 @@ def run_bench_sim(batches=(1, 256, 4096, 16384), repeats: int = 5, reference_sec
     for m in (bench_pymunk_physics(reference_seconds), bench_pymunk_env(reference_seconds)):
         log(m)
         results.append(m)
-    for batch in batches:
-        # Size the calls so each takes a fraction of a second: ~5M frames/s is the ballpark.
-        frames = int(np.clip(physics_seconds_per_call * 5e6 / batch, 24, 3000))
-        m = bench_physics(batch, frames, repeats)
-        log(m)
-        results.append(m)
-    for batch in batches:
-        m = bench_env(batch, decisions if batch > 1 else 38 * 20, repeats)
-        log(m)
-        results.append(m)
+    for kernel in kernels:
+        # Size the calls so each takes a fraction of a second at the kernel's ballpark rate.
+        ballpark = 30e6 if kernel == "native" else 5e6
+        for batch in batches:
+            frames = int(np.clip(physics_seconds_per_call * ballpark / batch, 24, 3000))
+            m = bench_physics(batch, frames, repeats, kernel=kernel)
+            log(m)
+            results.append(m)
+        for batch in batches:
+            m = bench_env(batch, decisions if batch > 1 else 38 * 20, repeats, kernel=kernel)
+            log(m)
+            results.append(m)
     return results

@@ -48,6 +48,8 @@ class EnvParams:
     solver_iterations: int = struct.field(pytree_node=False, default=C.SOLVER_ITERATIONS)
     substeps: int = struct.field(pytree_node=False, default=1)
     contact_slots: int = struct.field(pytree_node=False, default=2)
+    kernel: str = struct.field(pytree_node=False, default="auto")
+    """Physics implementation, "auto", "xla" or "native" (`vsfl.physics.jax_sim`)."""
 
     @property
     def frames_per_decision(self) -> int:
@@ -67,6 +69,7 @@ class EnvParams:
             solver_iterations=self.solver_iterations,
             substeps=self.substeps,
             contact_slots=self.contact_slots,
+            kernel=self.kernel,
         )
 
 

@@ -138,8 +138,9 @@ def make_play(env_params, networks: Networks, num_steps: int, *, record: bool = 
                      jnp.where(done, 0.0, episode_length))
             if not record:
                 return carry, Outcomes(terminated=terminated, truncated=truncated, solved=solved)
+            # values: filled in after the scan (below).
             step = Trajectory(obs=obs, actions=action, log_probs=action_log_probs(logits, action),
-                              values=networks.value(params, obs), rewards=reward, terminated=terminated,
+                              values=None, rewards=reward, terminated=terminated,
                               truncated=truncated, truncation_values=truncation_value, solved=solved,
                               episode_returns=jnp.where(done, episode_return, 0.0),
                               episode_lengths=jnp.where(done, episode_length, 0.0))
@@ -149,6 +150,9 @@ def make_play(env_params, networks: Networks, num_steps: int, *, record: bool = 
         (last_obs, _, _, _), steps = jax.lax.scan(one_step, carry, jax.random.split(key, num_steps))
         if not record:
             return steps, None
-        return steps, networks.value(params, last_obs)
+        # The critic of every visited observation in one batch of T*N, as with the last one: the
+        # same values as evaluating it step by step, with large products instead of T small ones.
+        values = networks.value(params, steps.obs.reshape((-1,) + steps.obs.shape[2:])).reshape(steps.rewards.shape)
+        return steps.replace(values=values), networks.value(params, last_obs)
 
     return play

@@ -115,8 +115,12 @@ struct GroupScene {
 
 // One Chipmunk step of length scene.dt: see the module docstring of jax_sim.py. `slots` is a
 // template parameter so that the per-slot arrays below live in registers.
-template <int slots>
+// `unit_mass`: every scene of the group has ball mass 1, so the products by the mass and by its
+// inverse (exactly 1) are left out; x * 1.0f == x, so the results are the same bits.
+template <int slots, bool unit_mass>
 inline void chipmunk_step(Group& s, const GroupScene& c, const Settings& cfg, const BlockList& present) {
+  auto by_mass = [&c](vf x) { return unit_mass ? x : x * c.mass; };
+  auto by_inv_mass = [&c](vf x) { return unit_mass ? x : x * c.inv_mass; };
   const vf zero = splat(0.0f), one = splat(1.0f);
   const vf dt = c.dt;
 
@@ -209,8 +213,8 @@ inline void chipmunk_step(Group& s, const GroupScene& c, const Settings& cfg, co
   for (int k = 0; k < slots; ++k) {
     const vi on = used[k] & slot_warm[k];
     const vf jn_k = select(on, slot_jn[k], zero), jt_k = select(on, slot_jt[k], zero);
-    s.vx = s.vx - (nx[k] * jn_k - ny[k] * jt_k) * c.inv_mass;
-    s.vy = s.vy - (ny[k] * jn_k + nx[k] * jt_k) * c.inv_mass;
+    s.vx = s.vx - by_inv_mass(nx[k] * jn_k - ny[k] * jt_k);
+    s.vy = s.vy - by_inv_mass(ny[k] * jn_k + nx[k] * jt_k);
     s.w = s.w - c.spin * jt_k;
   }
 
@@ -226,18 +230,18 @@ inline void chipmunk_step(Group& s, const GroupScene& c, const Settings& cfg, co
       if (!live[k]) continue;
       const vf v_n = s.vx * nx[k] + s.vy * ny[k];
       const vf v_t = s.vy * nx[k] - s.vx * ny[k] + c.radius * s.w;
-      const vf jn_new = vmax(jn[k] + (v_n - bounce[k]) * c.mass, zero);
+      const vf jn_new = vmax(jn[k] + by_mass(v_n - bounce[k]), zero);
       const vf jt_max = c.friction * jn_new;
       const vf jt_new = vmin(vmax(jt[k] + v_t * c.tangent_mass, -jt_max), jt_max);
       const vf djn = select(used[k], jn_new - jn[k], zero);
       const vf djt = select(used[k], jt_new - jt[k], zero);
-      const vf jb_new = vmax(jb[k] + (bias[k] + s.bvx * nx[k] + s.bvy * ny[k]) * c.mass, zero);
+      const vf jb_new = vmax(jb[k] + by_mass(bias[k] + s.bvx * nx[k] + s.bvy * ny[k]), zero);
       const vf djb = select(used[k], jb_new - jb[k], zero);
-      s.vx = s.vx - (nx[k] * djn - ny[k] * djt) * c.inv_mass;
-      s.vy = s.vy - (ny[k] * djn + nx[k] * djt) * c.inv_mass;
+      s.vx = s.vx - by_inv_mass(nx[k] * djn - ny[k] * djt);
+      s.vy = s.vy - by_inv_mass(ny[k] * djn + nx[k] * djt);
       s.w = s.w - c.spin * djt;
-      s.bvx = s.bvx - nx[k] * djb * c.inv_mass;
-      s.bvy = s.bvy - ny[k] * djb * c.inv_mass;
+      s.bvx = s.bvx - by_inv_mass(nx[k] * djb);
+      s.bvy = s.bvy - by_inv_mass(ny[k] * djb);
       jn[k] = jn[k] + djn;
       jt[k] = jt[k] + djt;
       jb[k] = jb[k] + djb;
@@ -297,6 +301,8 @@ void run_group(int64_t lane0, int64_t lanes, const Settings& cfg, Rows<const flo
       present.absent[present.absent_count++] = i;
     }
   }
+  bool unit_mass = true;
+  for (int l = 0; l < kWidth; ++l) unit_mass = unit_mass && c.mass[l] == 1.0f;
   const vi frame_budget = load<vi>(budget, lane0, lanes);
   const vf floor_y = load<vf>(floor, lane0, lanes);
 
@@ -304,7 +310,13 @@ void run_group(int64_t lane0, int64_t lanes, const Settings& cfg, Rows<const flo
   for (int64_t frame = 0; frame < cfg.max_frames; ++frame) {
     const vi running = (splati(static_cast<int32_t>(frame)) < frame_budget) & (s.y <= floor_y);
     Group next = s;
-    for (int64_t sub = 0; sub < cfg.substeps; ++sub) chipmunk_step<slots>(next, c, cfg, present);
+    for (int64_t sub = 0; sub < cfg.substeps; ++sub) {
+      if (unit_mass) {
+        chipmunk_step<slots, true>(next, c, cfg, present);
+      } else {
+        chipmunk_step<slots, false>(next, c, cfg, present);
+      }
+    }
     vf* now[9] = {&s.x, &s.y, &s.vx, &s.vy, &s.angle, &s.w, &s.bvx, &s.bvy, &s.bw};
     vf* then[9] = {&next.x, &next.y, &next.vx, &next.vy, &next.angle, &next.w, &next.bvx, &next.bvy, &next.bw};
     for (int f = 0; f < 9; ++f) *now[f] = select(running, *then[f], *now[f]);
