@@ -4,7 +4,8 @@
 
 - "xla": the pure-JAX kernel (any backend; the reference the native kernel is tested against);
 - "native": an XLA FFI custom call for the CPU, C++ with GCC vector extensions, that runs each
-  group of 16 scenes through all its frames in registers. It is 5-10x faster on the CPU.
+  group of 64 scenes (four 16-float vectors, whose dependency chains overlap) through all its
+  frames with its state in registers and L1. It is 5-10x faster on the CPU.
 
 `jax_sim` picks "native" on the CPU when this module can build it (`available()`), else "xla";
 `PhysicsParams.kernel` or the environment variable `VSFL_PHYSICS_KERNEL` (auto, xla, native)

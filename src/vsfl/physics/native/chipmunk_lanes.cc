@@ -4,7 +4,9 @@
 // Why: XLA:CPU runs the JAX kernel as a sequence of fused loops that each stream the whole
 // batch through memory, frame after frame. Here each group of `kWidth` scenes runs ALL its
 // frames with its state in registers and L1 before the next group starts, using GCC vector
-// extensions (one vector = kWidth scenes; AVX-512 when the CPU has it).
+// extensions: a group is kPack vectors of kNative floats (AVX-512 registers when the CPU has
+// them). The sequential-impulse solver is one long chain of dependent operations per vector;
+// kPack = 4 independent chains keep the vector units busy (measured: 2x over one vector).
 //
 // Contract (all arrays row-major, lanes = scenes, L lanes, N blocks):
 //   ball      f32 (9, L): x, y, vx, vy, angle, w, bias vx, bias vy, bias w
@@ -33,28 +35,107 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-constexpr int kWidth = 16;
+constexpr int kNative = 16;  // floats per SIMD register with AVX-512 (GCC splits it without)
+constexpr int kPack = 4;     // registers per group: independent dependency chains to overlap
+constexpr int kWidth = kNative * kPack;  // scenes per group
 constexpr int kMaxBlocks = 16;
 constexpr int kMaxSlots = 4;
 
-typedef float vf __attribute__((vector_size(kWidth * sizeof(float))));
-typedef int32_t vi __attribute__((vector_size(kWidth * sizeof(int32_t))));
+typedef float hf __attribute__((vector_size(kNative * sizeof(float))));
+typedef int32_t hi __attribute__((vector_size(kNative * sizeof(int32_t))));
 
-inline vf splat(float a) { return vf{} + a; }
-inline vi splati(int32_t a) { return vi{} + a; }
-inline vf select(vi mask, vf a, vf b) { return mask ? a : b; }
-inline vi selecti(vi mask, vi a, vi b) { return mask ? a : b; }
-inline vf vmax(vf a, vf b) { return a > b ? a : b; }  // jnp.maximum for non-NaN inputs
-inline vf vmin(vf a, vf b) { return a < b ? a : b; }
-inline vf vsqrt(vf a) {
+// kWidth lanes as kPack SIMD vectors; every operator works vector by vector.
+template <typename H, typename S>
+struct Pack {
+  H h[kPack];
+  S get(int l) const { return h[l / kNative][l % kNative]; }
+  void set(int l, S value) { h[l / kNative][l % kNative] = value; }
+};
+using vf = Pack<hf, float>;
+using vi = Pack<hi, int32_t>;
+
+#define VSFL_BINARY(OP)                                                                          \
+  template <typename H, typename S>                                                             \
+  inline Pack<H, S> operator OP(const Pack<H, S>& a, const Pack<H, S>& b) {                     \
+    Pack<H, S> r;                                                                               \
+    for (int g = 0; g < kPack; ++g) r.h[g] = a.h[g] OP b.h[g];                                  \
+    return r;                                                                                   \
+  }                                                                                             \
+  template <typename H, typename S>                                                             \
+  inline Pack<H, S> operator OP(const Pack<H, S>& a, S b) {                                     \
+    Pack<H, S> r;                                                                               \
+    for (int g = 0; g < kPack; ++g) r.h[g] = a.h[g] OP b;                                       \
+    return r;                                                                                   \
+  }
+VSFL_BINARY(+)
+VSFL_BINARY(-)
+VSFL_BINARY(*)
+VSFL_BINARY(/)
+VSFL_BINARY(&)
+VSFL_BINARY(|)
+#undef VSFL_BINARY
+
+#define VSFL_COMPARE(OP)                                                                         \
+  template <typename H, typename S>                                                             \
+  inline vi operator OP(const Pack<H, S>& a, const Pack<H, S>& b) {                             \
+    vi r;                                                                                       \
+    for (int g = 0; g < kPack; ++g) r.h[g] = a.h[g] OP b.h[g];                                  \
+    return r;                                                                                   \
+  }                                                                                             \
+  template <typename H, typename S>                                                             \
+  inline vi operator OP(const Pack<H, S>& a, S b) {                                             \
+    vi r;                                                                                       \
+    for (int g = 0; g < kPack; ++g) r.h[g] = a.h[g] OP b;                                       \
+    return r;                                                                                   \
+  }
+VSFL_COMPARE(<)
+VSFL_COMPARE(<=)
+VSFL_COMPARE(>)
+VSFL_COMPARE(==)
+VSFL_COMPARE(!=)
+#undef VSFL_COMPARE
+
+inline vf operator-(const vf& a) {
   vf r;
-  for (int l = 0; l < kWidth; ++l) r[l] = std::sqrt(a[l]);
+  for (int g = 0; g < kPack; ++g) r.h[g] = -a.h[g];
   return r;
 }
-inline bool any(vi mask) {
-  int32_t acc = 0;
-  for (int l = 0; l < kWidth; ++l) acc |= mask[l];
-  return acc != 0;
+
+inline vf splat(float a) {
+  vf r;
+  for (int g = 0; g < kPack; ++g) r.h[g] = hf{} + a;
+  return r;
+}
+inline vi splati(int32_t a) {
+  vi r;
+  for (int g = 0; g < kPack; ++g) r.h[g] = hi{} + a;
+  return r;
+}
+inline vf select(const vi& mask, const vf& a, const vf& b) {
+  vf r;
+  for (int g = 0; g < kPack; ++g) r.h[g] = mask.h[g] ? a.h[g] : b.h[g];
+  return r;
+}
+inline vi selecti(const vi& mask, const vi& a, const vi& b) {
+  vi r;
+  for (int g = 0; g < kPack; ++g) r.h[g] = mask.h[g] ? a.h[g] : b.h[g];
+  return r;
+}
+inline vf vmax(const vf& a, const vf& b) { return select(a > b, a, b); }  // jnp.maximum, non-NaN inputs
+inline vf vmin(const vf& a, const vf& b) { return select(a < b, a, b); }
+inline vf vsqrt(const vf& a) {
+  vf r;
+  for (int g = 0; g < kPack; ++g) {
+    for (int l = 0; l < kNative; ++l) r.h[g][l] = std::sqrt(a.h[g][l]);
+  }
+  return r;
+}
+inline bool any(const vi& mask) {
+  hi acc = mask.h[0];
+  for (int g = 1; g < kPack; ++g) acc |= mask.h[g];
+  int32_t bits = 0;
+  for (int l = 0; l < kNative; ++l) bits |= acc[l];
+  return bits != 0;
 }
 
 // A strided view: element (row, lane) of an (rows, L) array.
@@ -72,7 +153,7 @@ inline V load(const T* row, int64_t lane0, int64_t lanes) {
   if (lane0 + kWidth <= lanes) {
     std::memcpy(&v, row + lane0, sizeof(V));
   } else {
-    for (int l = 0; l < kWidth; ++l) v[l] = row[std::min<int64_t>(lane0 + l, lanes - 1)];
+    for (int l = 0; l < kWidth; ++l) v.set(l, row[std::min<int64_t>(lane0 + l, lanes - 1)]);
   }
   return v;
 }
@@ -82,7 +163,7 @@ inline void store(T* row, int64_t lane0, int64_t lanes, V v) {
   if (lane0 + kWidth <= lanes) {
     std::memcpy(row + lane0, &v, sizeof(V));
   } else {
-    for (int l = 0; lane0 + l < lanes; ++l) row[lane0 + l] = v[l];
+    for (int l = 0; lane0 + l < lanes; ++l) row[lane0 + l] = v.get(l);
   }
 }
 
@@ -287,7 +368,7 @@ void run_group(int64_t lane0, int64_t lanes, const Settings& cfg, Rows<const flo
   vf* param_fields[9] = {&c.dt, &c.gx, &c.gy, &c.friction, &c.elasticity, &c.mass, &c.block_radius, &c.slop,
                          &c.bias_coef};
   for (int f = 0; f < 9; ++f) *param_fields[f] = load<vf>(params.row(f), lane0, lanes);
-  for (int l = 0; l < kWidth; ++l) c.bias_coef[l] = 1.0f - std::pow(c.bias_coef[l], c.dt[l]);
+  for (int l = 0; l < kWidth; ++l) c.bias_coef.set(l, 1.0f - std::pow(c.bias_coef.get(l), c.dt.get(l)));
   c.inv_mass = splat(1.0f) / c.mass;
   const vf inv_moment = splat(2.0f) * c.inv_mass / (c.radius * c.radius);
   c.tangent_mass = splat(1.0f) / (c.inv_mass + inv_moment * c.radius * c.radius);
@@ -302,7 +383,7 @@ void run_group(int64_t lane0, int64_t lanes, const Settings& cfg, Rows<const flo
     }
   }
   bool unit_mass = true;
-  for (int l = 0; l < kWidth; ++l) unit_mass = unit_mass && c.mass[l] == 1.0f;
+  for (int l = 0; l < kWidth; ++l) unit_mass = unit_mass && c.mass.get(l) == 1.0f;
   const vi frame_budget = load<vi>(budget, lane0, lanes);
   const vf floor_y = load<vf>(floor, lane0, lanes);
 
