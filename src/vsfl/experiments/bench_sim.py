@@ -121,6 +121,8 @@ def bench_env(batch: int, decisions: int, repeats: int, seed: int = 0, kernel: s
             _obs, new_state, _, term, trunc, _info = E.step(k_step, state, action, params)
             ran = new_state.frame - state.frame
             _, reset_state = E.reset_to_level(k_step, level, params)
+            # Auto-reset onto the same level: keep the level's leaves (see vsfl.ppo.rollout).
+            reset_state = reset_state.replace(level=new_state.level)
             done = term | trunc
             new_state = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, new_state)
             return (new_state, frames + ran), None
