@@ -124,3 +124,33 @@ def test_the_library_is_built_once_and_cached(monkeypatch, tmp_path):
     assert path.parent == tmp_path / "kernels" and path.exists()
     stamp = path.stat().st_mtime_ns
     assert native.build() == path and path.stat().st_mtime_ns == stamp
+
+
+def _simulate(tmp_path, **env):
+    import os
+    import subprocess
+    import sys
+
+    level = tmp_path / "hole_hard.json"
+    template().save(level)
+    return subprocess.run([sys.executable, "-m", "vsfl.cli", "simulate", str(level), "--plan", "[[0.5, 1], [3.3, 0]]"],
+                          check=False, capture_output=True, text=True, timeout=300, env={**os.environ, **env})
+
+
+def test_without_a_compiler_the_cli_falls_back_to_xla_with_one_warning(tmp_path):
+    out = _simulate(tmp_path, CXX=str(tmp_path / "no-cxx"), VSFL_CACHE_DIR=str(tmp_path / "cache"))
+    assert out.returncode == 0, out.stderr
+    assert '"solved": true' in out.stdout
+    warning = [line for line in out.stderr.splitlines() if "native CPU physics kernel is unavailable" in line]
+    assert len(warning) == 1 and "using the XLA kernel" in warning[0]
+
+
+@pytest.mark.parametrize(("env", "message"), [
+    ({"VSFL_PHYSICS_KERNEL": "bogus"}, "unknown physics kernel 'bogus'"),
+    ({"VSFL_PHYSICS_KERNEL": "native", "CXX": "/no/such/cxx"}, "cannot run the C++ compiler /no/such/cxx"),
+])
+def test_a_bad_kernel_choice_is_a_one_line_cli_error(tmp_path, env, message):
+    out = _simulate(tmp_path, VSFL_CACHE_DIR=str(tmp_path / "cache"), **env)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("vsfl: error: ") and message in lines[0]

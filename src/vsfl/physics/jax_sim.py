@@ -48,6 +48,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from vsfl import constants as C
+from vsfl.errors import UserError
 from vsfl.physics import native
 
 NEVER_TOUCHED = 1 << 20
@@ -86,16 +87,21 @@ KERNELS = ("auto", "xla", "native")
 KERNEL_ENV = "VSFL_PHYSICS_KERNEL"
 
 
+class UnknownKernel(UserError, ValueError):
+    """A physics kernel name that is not one of `KERNELS`."""
+
+
 def resolve_kernel(requested: str = "auto") -> str:
     """The kernel that `requested` ("auto", "xla", "native") runs on the default backend.
 
     "auto" is replaced by `$VSFL_PHYSICS_KERNEL` when set, then means "native" on the CPU if
-    the native kernel builds, else "xla". Raises ValueError for an unknown name.
+    the native kernel builds, else "xla". Raises UnknownKernel (a ValueError and a UserError) for an
+    unknown name.
     """
     if requested == "auto":
         requested = os.environ.get(KERNEL_ENV, "auto").strip().lower() or "auto"
     if requested not in KERNELS:
-        raise ValueError(f"unknown physics kernel {requested!r} (from {KERNEL_ENV} or PhysicsParams.kernel); "
+        raise UnknownKernel(f"unknown physics kernel {requested!r} (from {KERNEL_ENV} or PhysicsParams.kernel); "
                          f"choose one of {', '.join(KERNELS)}")
     if requested == "auto":
         return "native" if jax.default_backend() == "cpu" and native.available() else "xla"

@@ -35,6 +35,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vsfl.errors import UserError
+
 SOURCE = Path(__file__).with_name("chipmunk_lanes.cc")
 TARGET_NAME = "vsfl_run_frames"
 HANDLER_SYMBOL = "VsflRunFrames"
@@ -50,8 +52,8 @@ MAX_BLOCKS = 16
 MAX_SLOTS = 4
 
 
-class NativeKernelError(RuntimeError):
-    """The native kernel cannot be built or loaded (the message says why)."""
+class NativeKernelError(UserError, RuntimeError):
+    """The native kernel cannot be built or loaded (the message says why, in one line)."""
 
 
 def cache_dir() -> Path:
@@ -140,8 +142,9 @@ def available() -> bool:
     try:
         _register()
     except (NativeKernelError, OSError) as error:
-        warnings.warn(f"vsfl: the native CPU physics kernel is unavailable ({error}); using the XLA kernel",
-                      RuntimeWarning, stacklevel=2)
+        # One line, without a source excerpt: "vsfl:0: RuntimeWarning: the native CPU ...".
+        warnings.warn_explicit(f"the native CPU physics kernel is unavailable ({error}); using the XLA kernel",
+                               RuntimeWarning, "vsfl", 0)
         return False
     return True
 
