@@ -29,8 +29,10 @@ def bench_sim(
         raise UserError(f"--batches: expected comma-separated integers, got {batches!r}") from None
     if any(b < 1 for b in sizes):
         raise UserError("--batches: sizes must be >= 1")
+    from vsfl.physics.jax_sim import KERNELS
+
     chosen = tuple(k.strip() for k in kernels.split(",") if k.strip()) or None
-    if chosen and any(k not in ("native", "xla") for k in chosen):
+    if chosen and any(k not in KERNELS or k == "auto" for k in chosen):
         raise UserError(f"--kernels: expected native and/or xla, got {kernels!r}")
     console = Console()
     console.print(f"machine: {machine_description()}")

@@ -33,7 +33,7 @@ from vsfl.game import env as E
 from vsfl.game.builtin import TEMPLATE_NAME, template
 from vsfl.game.level_arrays import from_level
 from vsfl.game.pymunk_env import PymunkEnv, wrapper_observation
-from vsfl.physics import jax_sim, native
+from vsfl.physics import jax_sim
 from vsfl.physics.pymunk_backend import PymunkGame
 
 
@@ -248,7 +248,7 @@ def machine_description() -> str:
 
 def available_kernels() -> tuple[str, ...]:
     """The physics kernels this machine can run: native (when it builds) and xla."""
-    return ("native", "xla") if jax.default_backend() == "cpu" and native.available() else ("xla",)
+    return ("native", "xla") if jax_sim.native_kernel_usable() else ("xla",)
 
 
 def run_bench_sim(batches=(1, 256, 4096, 16384), repeats: int = 5, reference_seconds: float = 5.0,

@@ -104,8 +104,13 @@ def resolve_kernel(requested: str = "auto") -> str:
         raise UnknownKernel(f"unknown physics kernel {requested!r} (from {KERNEL_ENV} or PhysicsParams.kernel); "
                          f"choose one of {', '.join(KERNELS)}")
     if requested == "auto":
-        return "native" if jax.default_backend() == "cpu" and native.available() else "xla"
+        return "native" if native_kernel_usable() else "xla"
     return requested
+
+
+def native_kernel_usable() -> bool:
+    """True when the default backend is the CPU and the native kernel builds here."""
+    return jax.default_backend() == "cpu" and native.available()
 
 
 @struct.dataclass
@@ -423,7 +428,7 @@ def _frames_native(state, scene, params, max_frames, frame_budget, floor_y):
         position=ball[0:2], velocity=ball[2:4], angle=ball[4], angular_velocity=ball[5],
         bias_velocity=ball[6:8], bias_angular_velocity=ball[8],
         normal_impulse=jn.reshape(blocks), tangent_impulse=jt.reshape(blocks), age=age.reshape(blocks),
-        block_active=jnp.broadcast_to(state.block_active, blocks),
+        block_active=state.block_active,
     )
     return out, frames_run.reshape(lane_shape)
 

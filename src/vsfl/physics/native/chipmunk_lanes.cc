@@ -390,22 +390,18 @@ void run_group(int64_t lane0, int64_t lanes, const Settings& cfg, Rows<const flo
   vi frames_run = splati(0);
   for (int64_t frame = 0; frame < cfg.max_frames; ++frame) {
     const vi running = (splati(static_cast<int32_t>(frame)) < frame_budget) & (s.y <= floor_y);
-    Group next = s;
+    // Step the group in place; a stopped scene gets its ball back (its contact cache keeps
+    // the new values, as in the JAX kernel).
+    vf before[9];
+    for (int f = 0; f < 9; ++f) before[f] = *ball_fields[f];
     for (int64_t sub = 0; sub < cfg.substeps; ++sub) {
       if (unit_mass) {
-        chipmunk_step<slots, true>(next, c, cfg, present);
+        chipmunk_step<slots, true>(s, c, cfg, present);
       } else {
-        chipmunk_step<slots, false>(next, c, cfg, present);
+        chipmunk_step<slots, false>(s, c, cfg, present);
       }
     }
-    vf* now[9] = {&s.x, &s.y, &s.vx, &s.vy, &s.angle, &s.w, &s.bvx, &s.bvy, &s.bw};
-    vf* then[9] = {&next.x, &next.y, &next.vx, &next.vy, &next.angle, &next.w, &next.bvx, &next.bvy, &next.bw};
-    for (int f = 0; f < 9; ++f) *now[f] = select(running, *then[f], *now[f]);
-    for (int i = 0; i < n; ++i) {
-      s.jn[i] = next.jn[i];
-      s.jt[i] = next.jt[i];
-      s.age[i] = next.age[i];
-    }
+    for (int f = 0; f < 9; ++f) *ball_fields[f] = select(running, *ball_fields[f], before[f]);
     frames_run = frames_run - running;
   }
 
