@@ -124,3 +124,53 @@ def test_row_by_row_and_single_product_forms_agree():
     grad_small = jax.grad(loss)(PARAMS, jnp.asarray(small))
     for a, b in zip(jax.tree.leaves(grad_big), jax.tree.leaves(grad_small), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("outputs_", [7, 1])
+def test_narrow_affine_has_the_gradients_of_a_dense_layer(outputs_):
+    """The heads' affine map with its own VJP: value and all three gradients equal those of
+    x @ kernel + bias differentiated by JAX, with leading batch dims and under vmap."""
+    from vsfl.ppo.networks import narrow_affine
+
+    rng = np.random.default_rng(3)
+    x = jnp.asarray(rng.normal(size=(2, 5, 6, 32)).astype(np.float32))
+    kernel = jnp.asarray(rng.normal(size=(2, 32, outputs_)).astype(np.float32))
+    bias = jnp.asarray(rng.normal(size=(2, outputs_)).astype(np.float32))
+    weights = jnp.asarray(rng.normal(size=(5, 6, outputs_)).astype(np.float32))
+
+    def loss(affine, x, kernel, bias):
+        return jnp.sum(jnp.tanh(affine(x, kernel, bias)) * weights)
+
+    plain = lambda x, k, b: jnp.dot(x, k) + b  # noqa: E731
+    for affine in (narrow_affine, plain):
+        assert affine(x[0], kernel[0], bias[0]).shape == (5, 6, outputs_)
+    want = jax.vmap(jax.value_and_grad(lambda *a: loss(plain, *a), argnums=(0, 1, 2)))(x, kernel, bias)
+    got = jax.vmap(jax.value_and_grad(lambda *a: loss(narrow_affine, *a), argnums=(0, 1, 2)))(x, kernel, bias)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_head_parameters_are_those_of_flax_dense():
+    """The head keeps flax Dense's name, shapes, initialiser and key: a Dense built the same way
+    inside the tower's scope initialises to the same bits."""
+    import flax.linen as nn
+
+    from vsfl.ppo.networks import _dense
+
+    class DenseHeadTower(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            return _dense(NUM_ACTIONS, 0.01, "head")(x)
+
+    x = jnp.zeros((1, 256), jnp.float32)
+    dense = DenseHeadTower().init(jax.random.PRNGKey(0), x)["params"]["head"]
+    from vsfl.ppo.networks import _DenseParameters
+
+    class OursHeadTower(nn.Module):
+        @nn.compact
+        def __call__(self, x):
+            return _DenseParameters(256, NUM_ACTIONS, 0.01, name="head")()
+
+    ours = OursHeadTower().init(jax.random.PRNGKey(0), x)["params"]["head"]
+    for name in ("kernel", "bias"):
+        np.testing.assert_array_equal(np.asarray(dense[name]), np.asarray(ours[name]))

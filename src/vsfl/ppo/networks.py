@@ -120,6 +120,30 @@ def _affine(kernel: jnp.ndarray, bias: jnp.ndarray) -> Callable[[jnp.ndarray], j
     return lambda x: jnp.dot(x, kernel) + bias
 
 
+@jax.custom_vjp
+def narrow_affine(x: jnp.ndarray, kernel: jnp.ndarray, bias: jnp.ndarray) -> jnp.ndarray:
+    """x [..., in] @ kernel [in, out] + bias [out], for a layer with few outputs (the heads).
+
+    The same function and gradients as flax's Dense; only the kernel's gradient is computed as
+    (g^T x)^T with the transpose kept out of the product (an optimisation barrier): XLA:CPU runs
+    x^T g with 7 or 1 output columns ~6x slower than g^T x (benchmarks/RESULTS.md)."""
+    return jnp.dot(x, kernel) + bias
+
+
+def _narrow_affine_fwd(x, kernel, bias):
+    return narrow_affine(x, kernel, bias), (x, kernel)
+
+
+def _narrow_affine_bwd(residuals, g):
+    x, kernel = residuals
+    rows_x, rows_g = x.reshape(-1, x.shape[-1]), g.reshape(-1, g.shape[-1])
+    d_kernel = jax.lax.optimization_barrier(rows_g.T @ rows_x).T
+    return jnp.dot(g, kernel.T), d_kernel, jnp.sum(rows_g, axis=0)
+
+
+narrow_affine.defvjp(_narrow_affine_fwd, _narrow_affine_bwd)
+
+
 def split_observation(obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     """obs [..., 122] -> (objects [..., 12, 9], action positions [..., 7, 2])."""
     if obs.shape[-1] != OBSERVATION_SIZE:
@@ -208,7 +232,8 @@ class Tower(nn.Module):
 
         for i, width in enumerate(self.mlp_hidden):
             x = act(_dense(width, hidden_gain, f"mlp_{i}")(x))
-        return _dense(self.outputs, self.head_gain, "head")(x)
+        head = _DenseParameters(x.shape[-1], self.outputs, self.head_gain, name="head")()
+        return narrow_affine(x, *head)
 
 
 @dataclasses.dataclass(frozen=True)

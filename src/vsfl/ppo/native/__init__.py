@@ -7,8 +7,10 @@ encoder 2 -> 8 -> 16 over the 7 action rows, in slot order) two ways:
 - "xla": jnp operations (any backend, any encoder widths; the reference this kernel is tested
   against);
 - "native": XLA FFI custom calls for the CPU, forward and backward (`encode` has a custom VJP),
-  that encode a sample's rows in registers, skip the absent object rows, and run on XLA's intra-op
-  thread pool. The update's gradient step is ~1.3x faster with it on the 2-core machine.
+  that encode blocks of 16 samples with one sample per vector lane (every product a full-width
+  multiply-add, the pool over rows lane-wise), skip the object rows no sample of a block has, and
+  run on XLA's intra-op thread pool. The update's gradient step is ~1.3x faster with it on the
+  2-core machine.
 
 For acting, `tower_forward` computes a whole tower (encoders, MLP, head) in one call, forward
 only; ~1.8x faster than XLA at the rollout's batch of 64 (benchmarks/RESULTS.md).

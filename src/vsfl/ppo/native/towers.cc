@@ -26,7 +26,9 @@
 // The observation gets no gradient (it is data). Ties in the max pool share the gradient
 // equally among the tied rows, as jnp.max does.
 //
-// Work is cut into chunks of kChunk samples of one group, run on XLA's intra-op thread pool.
+// The encoders run on blocks of kLanes = 16 samples with one sample per vector lane (see "Lane
+// blocks" below). Work is cut into chunks of kChunk samples of one group, run on XLA's intra-op
+// thread pool.
 // Weight gradients are summed per chunk and the chunks are added in a fixed order, so results do
 // not depend on the number of threads or on scheduling: the kernel is deterministic.
 //
@@ -58,8 +60,6 @@ constexpr int kE = 16;            // object encoder output width
 constexpr int kHA = 8;            // action encoder hidden width
 constexpr int kEA = 16;           // action encoder output width
 constexpr int kFeat = 2 * kE + kSlots * kEA;  // 144
-constexpr int kObjRes = kH1 + kE;             // 48 residual floats per object row
-constexpr int kActRes = kHA + kEA;            // 24 residual floats per action row
 constexpr int64_t kChunk = 128;               // samples per work item
 
 typedef float v16 __attribute__((vector_size(64)));
@@ -136,24 +136,31 @@ inline V Slope(V y) {
 
 inline v16 Max(v16 a, v16 b) { return b > a ? b : a; }
 
-inline bool RowPresent(const float* x) {
-  bool present = false;
-  for (int k = 0; k < kFeatures; ++k) present |= x[k] != 0.0f;
-  return present;
+inline bool Any(v16i mask) {
+  int32_t bits = 0;
+  for (int l = 0; l < 16; ++l) bits |= mask[l];
+  return bits != 0;
 }
 
-// The weights of one group as vectors: w1[k] is input k's row of W1 (32 floats = 2 vectors).
+// The weights of one group. The vector layout (w1[k] is input k's row of W1, 32 floats = 2
+// vectors) is also read as plain row-major float arrays by the lane-block code below.
 struct Weights {
   v16 w1[kFeatures][2];
   v16 b1[2];
   v16 w2[kH1];       // row j of W2 (16 floats)
-  v16 w2t[kE][2];    // column u of W2 (32 floats), for the backward pass
   v16 b2;
   v8 a1[2];          // row i of A1 (8 floats)
   v8 c1;
   v16 a2[kHA];       // row j of A2 (16 floats)
-  v8 a2t[kEA];       // column u of A2 (8 floats), for the backward pass
   v16 c2;
+  const float* W1() const { return reinterpret_cast<const float*>(w1); }  // [9][32]
+  const float* B1() const { return reinterpret_cast<const float*>(b1); }  // [32]
+  const float* W2() const { return reinterpret_cast<const float*>(w2); }  // [32][16]
+  const float* B2() const { return reinterpret_cast<const float*>(&b2); }
+  const float* A1() const { return reinterpret_cast<const float*>(a1); }  // [2][8]
+  const float* C1() const { return reinterpret_cast<const float*>(&c1); }
+  const float* A2() const { return reinterpret_cast<const float*>(a2); }  // [8][16]
+  const float* C2() const { return reinterpret_cast<const float*>(&c2); }
 };
 
 struct WeightPointers {
@@ -161,86 +168,181 @@ struct WeightPointers {
 };
 
 void LoadWeights(const WeightPointers& p, int64_t g, Weights& w) {
-  const float* w1 = p.w1 + g * kFeatures * kH1;
-  const float* w2 = p.w2 + g * kH1 * kE;
-  const float* a2 = p.a2 + g * kHA * kEA;
-  for (int k = 0; k < kFeatures; ++k) {
-    w.w1[k][0] = Load<v16>(w1 + k * kH1);
-    w.w1[k][1] = Load<v16>(w1 + k * kH1 + 16);
-  }
-  w.b1[0] = Load<v16>(p.b1 + g * kH1);
-  w.b1[1] = Load<v16>(p.b1 + g * kH1 + 16);
-  w.b2 = Load<v16>(p.b2 + g * kE);
-  for (int i = 0; i < 2; ++i) w.a1[i] = Load<v8>(p.a1 + g * 2 * kHA + i * kHA);
-  w.c1 = Load<v8>(p.c1 + g * kHA);
-  w.c2 = Load<v16>(p.c2 + g * kEA);
-  for (int j = 0; j < kH1; ++j) w.w2[j] = Load<v16>(w2 + j * kE);
-  for (int u = 0; u < kE; ++u)
-    for (int j = 0; j < kH1; ++j) w.w2t[u][j / 16][j % 16] = w2[j * kE + u];
-  for (int j = 0; j < kHA; ++j) w.a2[j] = Load<v16>(a2 + j * kEA);
-  for (int u = 0; u < kEA; ++u)
-    for (int j = 0; j < kHA; ++j) w.a2t[u][j] = a2[j * kEA + u];
+  std::memcpy(w.w1, p.w1 + g * kFeatures * kH1, sizeof(w.w1));
+  std::memcpy(w.b1, p.b1 + g * kH1, sizeof(w.b1));
+  std::memcpy(w.w2, p.w2 + g * kH1 * kE, sizeof(w.w2));
+  std::memcpy(&w.b2, p.b2 + g * kE, sizeof(w.b2));
+  std::memcpy(w.a1, p.a1 + g * 2 * kHA, sizeof(w.a1));
+  std::memcpy(&w.c1, p.c1 + g * kHA, sizeof(w.c1));
+  std::memcpy(w.a2, p.a2 + g * kHA * kEA, sizeof(w.a2));
+  std::memcpy(&w.c2, p.c2 + g * kEA, sizeof(w.c2));
 }
 
-// Forward over samples [s0, s1) of one group. If res_obj / res_act are not null, the activations
-// are stored there too: per object row the 32 hidden then the 16 output activations (zeros for an
-// absent row), per action row the 8 hidden then the 16 output activations.
+// ---------------------------------------------------------------------------------------------
+// Lane blocks: the encoders run on kLanes samples at a time with one sample per vector lane, so
+// every product is a full-width multiply-add by a broadcast weight, the activations and the pool
+// over rows are lane-wise, and nothing is reduced across lanes until a chunk's weight gradients
+// are summed. Observations and feature (gradients) are transposed into and out of this layout
+// 16 x 16 at a time in registers.
+
+constexpr int kLanes = 16;
+constexpr int kPadded = 128;  // an observation padded to whole vectors
+
+// Swaps the off-diagonal s x s blocks of every 2s x 2s block of the 16 x 16 matrix m (rows are
+// vectors); rounds s = 8, 4, 2, 1 together transpose it.
+template <int s>
+inline void TransposeRound(v16* m) {
+  v16i lo, hi;
+  for (int l = 0; l < 16; ++l) {
+    lo[l] = (l & s) ? 16 + l - s : l;
+    hi[l] = (l & s) ? 16 + l : l + s;
+  }
+  for (int i = 0; i < 16; ++i) {
+    if (i & s) continue;
+    const v16 a = m[i], b = m[i + s];
+    m[i] = __builtin_shuffle(a, b, lo);
+    m[i + s] = __builtin_shuffle(a, b, hi);
+  }
+}
+
+inline void Transpose16(v16* m) {
+  TransposeRound<8>(m);
+  TransposeRound<4>(m);
+  TransposeRound<2>(m);
+  TransposeRound<1>(m);
+}
+
+// rows x 16t.. of a [n][ld] block, transposed: out[c] = column 16t + c over the 16 rows (rows
+// past n read as zero). `ld` floats per row; columns past `width` read as zero.
+inline void LoadTransposed(const float* src, int n, int64_t ld, int width, v16* out, int columns) {
+  for (int t = 0; 16 * t < columns; ++t) {
+    v16 m[16];
+    for (int s = 0; s < 16; ++s) {
+      m[s] = v16{};
+      if (s >= n) continue;
+      const int c0 = 16 * t, c1 = std::min(width, c0 + 16);
+      if (c1 - c0 == 16) {
+        m[s] = Load<v16>(src + s * ld + c0);
+      } else {
+        for (int c = c0; c < c1; ++c) m[s][c - c0] = src[s * ld + c];
+      }
+    }
+    Transpose16(m);
+    for (int c = 0; c < 16; ++c) out[16 * t + c] = m[c];
+  }
+}
+
+// The inverse: in[c] (column c over the samples) to rows of `columns` floats, for n samples.
+inline void StoreTransposed(const v16* in, int columns, int n, int64_t ld, float* dst) {
+  for (int t = 0; 16 * t < columns; ++t) {
+    v16 m[16];
+    for (int c = 0; c < 16; ++c) m[c] = in[16 * t + c];
+    Transpose16(m);
+    for (int s = 0; s < n; ++s) Store(dst + s * ld + 16 * t, m[s]);
+  }
+}
+
+// The observations of one block, samples in lanes.
+struct LaneInput {
+  v16 x[kPadded];          // x[f]: observation float f of every sample
+  v16i present[kRows];     // object row r is not all zero
+  v16i has_rows;           // the sample has at least one present row
+  bool row_any[kRows];     // some sample of the block has row r
+};
+
+void LoadLanes(const float* obs, int n, LaneInput& in) {
+  LoadTransposed(obs, n, kObs, kObs, in.x, kPadded);
+  const v16 zero = {};
+  in.has_rows = v16i{};
+  for (int r = 0; r < kRows; ++r) {
+    v16i p = in.x[r * kFeatures] != zero;
+    for (int k = 1; k < kFeatures; ++k) p |= in.x[r * kFeatures + k] != zero;
+    in.present[r] = p;
+    in.has_rows |= p;
+    in.row_any[r] = Any(p);
+  }
+}
+
+// The activations of one block that the backward pass needs.
+struct LaneActivations {
+  v16 h[kRows][kH1];   // object encoder hidden activations
+  v16 z[kRows][kE];    // object encoder outputs
+  v16 mx[kE];          // their max over the present rows
+  v16 u[kSlots][kHA];  // action encoder hidden activations
+  v16 za[kSlots][kEA]; // action encoder outputs
+};
+
+// feat[0..144): the block's encoder features (column-wise); with acts, the activations too.
 template <bool kRelu>
-void ForwardChunk(const Weights& w, const float* obs, float* feat, float* res_obj, float* res_act, int64_t s0,
-                  int64_t s1) {
-  for (int64_t s = s0; s < s1; ++s) {
-    const float* o = obs + s * kObs;
-    float* f = feat + s * kFeat;
-    float* ro = res_obj ? res_obj + s * kRows * kObjRes : nullptr;
-    float* ra = res_act ? res_act + s * kSlots * kActRes : nullptr;
-    v16 sum = {};
-    v16 mx = Splat<v16>(-std::numeric_limits<float>::infinity());
-    bool any = false;
-    for (int r = 0; r < kRows; ++r) {
-      const float* x = o + r * kFeatures;
-      if (!RowPresent(x)) {
-        if (ro) std::memset(ro + r * kObjRes, 0, kObjRes * sizeof(float));
-        continue;
-      }
-      any = true;
-      v16 h0 = w.b1[0], h1 = w.b1[1];
+void ForwardLanes(const Weights& w, const LaneInput& in, v16* feat, LaneActivations* acts) {
+  const float *W1 = w.W1(), *B1 = w.B1(), *W2 = w.W2(), *B2 = w.B2();
+  const float *A1 = w.A1(), *C1 = w.C1(), *A2 = w.A2(), *C2 = w.C2();
+  v16 sum[kE], mx[kE];
+  for (int u = 0; u < kE; ++u) {
+    sum[u] = v16{};
+    mx[u] = Splat<v16>(-std::numeric_limits<float>::infinity());
+  }
+  v16 h_local[kH1], z[kE];
+  for (int r = 0; r < kRows; ++r) {
+    if (!in.row_any[r]) continue;
+    const v16* x = in.x + r * kFeatures;
+    v16* h = acts ? acts->h[r] : h_local;
+    for (int half = 0; half < 2; ++half) {
+      v16 acc[16];
+      for (int j = 0; j < 16; ++j) acc[j] = Splat<v16>(B1[16 * half + j]);
       for (int k = 0; k < kFeatures; ++k) {
-        h0 += x[k] * w.w1[k][0];
-        h1 += x[k] * w.w1[k][1];
+        const v16 xk = x[k];
+        for (int j = 0; j < 16; ++j) acc[j] += xk * W1[k * kH1 + 16 * half + j];
       }
-      h0 = Activate<kRelu>(h0);
-      h1 = Activate<kRelu>(h1);
-      alignas(64) float hs[kH1];  // broadcast from memory: cheaper than extracting lanes
-      Store(hs, h0);
-      Store(hs + 16, h1);
-      v16 z = w.b2;
-      for (int j = 0; j < kH1; ++j) z += hs[j] * w.w2[j];
-      z = Activate<kRelu>(z);
-      sum += z;
-      mx = Max(mx, z);
-      if (ro) {
-        Store(ro + r * kObjRes, h0);
-        Store(ro + r * kObjRes + 16, h1);
-        Store(ro + r * kObjRes + 32, z);
-      }
+      for (int j = 0; j < 16; ++j) h[16 * half + j] = Activate<kRelu>(acc[j]);
     }
-    if (!any) mx = v16{};
-    Store(f, sum);
-    Store(f + kE, mx);
-    for (int a = 0; a < kSlots; ++a) {
-      const float p0 = o[kActionsAt + 2 * a], p1 = o[kActionsAt + 2 * a + 1];
-      const v8 u = Activate<kRelu>(w.c1 + p0 * w.a1[0] + p1 * w.a1[1]);
-      alignas(32) float us[kHA];
-      Store(us, u);
-      v16 z = w.c2;
-      for (int j = 0; j < kHA; ++j) z += us[j] * w.a2[j];
-      z = Activate<kRelu>(z);
-      Store(f + 2 * kE + a * kEA, z);
-      if (ra) {
-        Store(ra + a * kActRes, u);
-        Store(ra + a * kActRes + kHA, z);
-      }
+    for (int u = 0; u < kE; ++u) z[u] = Splat<v16>(B2[u]);
+    for (int j = 0; j < kH1; ++j) {
+      const v16 hj = h[j];
+      for (int u = 0; u < kE; ++u) z[u] += hj * W2[j * kE + u];
     }
+    const v16i p = in.present[r];
+    for (int u = 0; u < kE; ++u) {
+      z[u] = Activate<kRelu>(z[u]);
+      sum[u] += p ? z[u] : v16{};
+      mx[u] = p ? Max(mx[u], z[u]) : mx[u];
+      if (acts) acts->z[r][u] = z[u];
+    }
+  }
+  for (int u = 0; u < kE; ++u) {
+    mx[u] = in.has_rows ? mx[u] : v16{};
+    feat[u] = sum[u];
+    feat[kE + u] = mx[u];
+    if (acts) acts->mx[u] = mx[u];
+  }
+  for (int a = 0; a < kSlots; ++a) {
+    const v16 p0 = in.x[kActionsAt + 2 * a], p1 = in.x[kActionsAt + 2 * a + 1];
+    v16 u_local[kHA];
+    v16* uu = acts ? acts->u[a] : u_local;
+    for (int j = 0; j < kHA; ++j) uu[j] = Activate<kRelu>(C1[j] + p0 * A1[j] + p1 * A1[kHA + j]);
+    v16* za = feat + 2 * kE + a * kEA;
+    for (int v = 0; v < kEA; ++v) za[v] = Splat<v16>(C2[v]);
+    for (int j = 0; j < kHA; ++j) {
+      const v16 uj = uu[j];
+      for (int v = 0; v < kEA; ++v) za[v] += uj * A2[j * kEA + v];
+    }
+    for (int v = 0; v < kEA; ++v) {
+      za[v] = Activate<kRelu>(za[v]);
+      if (acts) acts->za[a][v] = za[v];
+    }
+  }
+}
+
+// Encoder features of samples [s0, s1) of one group, written row-major to feat.
+template <bool kRelu>
+void ForwardChunk(const Weights& w, const float* obs, float* feat, int64_t s0, int64_t s1) {
+  LaneInput in;
+  v16 f[kFeat];
+  for (int64_t b0 = s0; b0 < s1; b0 += kLanes) {
+    const int n = static_cast<int>(std::min<int64_t>(kLanes, s1 - b0));
+    LoadLanes(obs + b0 * kObs, n, in);
+    ForwardLanes<kRelu>(w, in, f, nullptr);
+    StoreTransposed(f, kFeat, n, kFeat, feat + b0 * kFeat);
   }
 }
 
@@ -272,138 +374,161 @@ struct Grads {
   }
 };
 
-// Backward over samples [s0, s1) of one group, adding the weight gradients to g.
-//
-// In blocks of kBlock samples: (1) the activations are recomputed into L1 (cheaper than storing
-// them in the forward call and reading them back from memory); (2) each present object row's
-// output and hidden gradients, and each action row's, are computed and kept; (3) the weight
-// gradients are summed over the block's rows with their accumulators in registers (outer
-// products, as a small matrix product), then added to g.
-constexpr int kBlock = 16;
+// Weight gradients per lane (summed over the lanes at the end of a chunk).
+struct LaneGrads {
+  v16 w1[kFeatures][kH1];
+  v16 b1[kH1];
+  v16 w2[kH1][kE];
+  v16 b2[kE];
+  v16 a1[2][kHA];
+  v16 c1[kHA];
+  v16 a2[kHA][kEA];
+  v16 c2[kEA];
+};
 
-template <bool kRelu>
-void BackwardChunk(const Weights& w, const float* obs, const float* dfeat, int64_t s0, int64_t s1, Grads& g) {
-  const v16 one = Splat<v16>(1.0f), zero = {};
-  alignas(64) float ro[kBlock * kRows * kObjRes];    // recomputed activations, per sample and row
-  alignas(64) float ra[kBlock * kSlots * kActRes];
-  alignas(64) float features[kBlock * kFeat];
-  alignas(64) float dz[kBlock * kRows * kE];         // d (object encoder output pre-activation)
-  alignas(64) float dh[kBlock * kRows * kH1];        // d (object encoder hidden pre-activation)
-  alignas(64) float dza[kBlock * kSlots * kEA];      // the same for the action rows
-  alignas(64) float dua[kBlock * kSlots * kHA];
-  const float* rows_x[kBlock * kRows];               // the present rows' features
-  const float* rows_h[kBlock * kRows];               // ... and their hidden activations
-  for (int64_t b0 = s0; b0 < s1; b0 += kBlock) {
-    const int n = static_cast<int>(std::min<int64_t>(kBlock, s1 - b0));
-    ForwardChunk<kRelu>(w, obs + b0 * kObs, features, ro, ra, 0, n);
-    int rows = 0;
-    for (int i = 0; i < n; ++i) {
-      const float* o = obs + (b0 + i) * kObs;
-      const float* df = dfeat + (b0 + i) * kFeat;
-      const float* rs = ro + i * kRows * kObjRes;
-      bool present[kRows];
-      bool any = false;
-      v16 mx = Splat<v16>(-std::numeric_limits<float>::infinity());
-      for (int r = 0; r < kRows; ++r) {
-        present[r] = RowPresent(o + r * kFeatures);
-        if (present[r]) {
-          any = true;
-          mx = Max(mx, Load<v16>(rs + r * kObjRes + 32));
-        }
-      }
-      if (any) {
-        v16 ties = {};
-        for (int r = 0; r < kRows; ++r)
-          if (present[r]) ties += Load<v16>(rs + r * kObjRes + 32) == mx ? one : zero;
-        const v16 dsum = Load<v16>(df);
-        const v16 dmax = Load<v16>(df + kE) / ties;
-        for (int r = 0; r < kRows; ++r) {
-          if (!present[r]) continue;
-          const float* h = rs + r * kObjRes;
-          const v16 z = Load<v16>(h + 32);
-          const v16 d = (dsum + (z == mx ? dmax : zero)) * Slope<kRelu>(z);
-          alignas(64) float ds[kE];
-          Store(ds, d);
-          v16 d0 = {}, d1 = {};
-          for (int u = 0; u < kE; ++u) {
-            d0 += ds[u] * w.w2t[u][0];
-            d1 += ds[u] * w.w2t[u][1];
-          }
-          Store(dz + rows * kE, d);
-          Store(dh + rows * kH1, d0 * Slope<kRelu>(Load<v16>(h)));
-          Store(dh + rows * kH1 + 16, d1 * Slope<kRelu>(Load<v16>(h + 16)));
-          rows_x[rows] = o + r * kFeatures;
-          rows_h[rows] = h;
-          ++rows;
-        }
-      }
-      for (int a = 0; a < kSlots; ++a) {
-        const float* ua = ra + (i * kSlots + a) * kActRes;
-        const v16 d = Load<v16>(df + 2 * kE + a * kEA) * Slope<kRelu>(Load<v16>(ua + kHA));
-        alignas(64) float ds[kEA];
-        Store(ds, d);
-        v8 du = {};
-        for (int v = 0; v < kEA; ++v) du += ds[v] * w.a2t[v];
-        Store(dza + (i * kSlots + a) * kEA, d);
-        Store(dua + (i * kSlots + a) * kHA, du * Slope<kRelu>(Load<v8>(ua)));
-      }
-    }
-    // Object encoder: W2 gradient in two register blocks of 16 rows, then W1 and the biases.
-    for (int half = 0; half < 2; ++half) {
-      v16 acc[16] = {};
-      for (int q = 0; q < rows; ++q) {
-        const v16 d = Load<v16>(dz + q * kE);
-        const float* h = rows_h[q] + 16 * half;
-        for (int j = 0; j < 16; ++j) acc[j] += h[j] * d;
-      }
-      for (int j = 0; j < 16; ++j) g.w2[16 * half + j] += acc[j];
-    }
-    {
-      v16 acc[kFeatures][2] = {};
-      v16 bias0 = {}, bias1 = {}, bias2 = {};
-      for (int q = 0; q < rows; ++q) {
-        const v16 d0 = Load<v16>(dh + q * kH1), d1 = Load<v16>(dh + q * kH1 + 16);
-        const float* x = rows_x[q];
-        for (int k = 0; k < kFeatures; ++k) {
-          acc[k][0] += x[k] * d0;
-          acc[k][1] += x[k] * d1;
-        }
-        bias0 += d0;
-        bias1 += d1;
-        bias2 += Load<v16>(dz + q * kE);
-      }
-      for (int k = 0; k < kFeatures; ++k) {
-        g.w1[k][0] += acc[k][0];
-        g.w1[k][1] += acc[k][1];
-      }
-      g.b1[0] += bias0;
-      g.b1[1] += bias1;
-      g.b2 += bias2;
-    }
-    // Action encoder.
-    {
-      v16 acc[kHA] = {};
-      v16 bias2 = {};
-      v8 acc1[2] = {};
-      v8 bias1 = {};
-      for (int q = 0; q < n * kSlots; ++q) {
-        const v16 d = Load<v16>(dza + q * kEA);
-        const float* u = ra + q * kActRes;
-        for (int j = 0; j < kHA; ++j) acc[j] += u[j] * d;
-        bias2 += d;
-        const v8 du = Load<v8>(dua + q * kHA);
-        const float* p = obs + (b0 + q / kSlots) * kObs + kActionsAt + 2 * (q % kSlots);
-        acc1[0] += p[0] * du;
-        acc1[1] += p[1] * du;
-        bias1 += du;
-      }
-      for (int j = 0; j < kHA; ++j) g.a2[j] += acc[j];
-      g.c2 += bias2;
-      g.a1[0] += acc1[0];
-      g.a1[1] += acc1[1];
-      g.c1 += bias1;
+// Lane i of the result: the sum of the lanes of v[i] (16 vectors).
+inline v16 SumLanes16(const v16* v) {
+  v16 m[16];
+  for (int i = 0; i < 16; ++i) m[i] = v[i];
+  Transpose16(m);
+  v16 total = m[0];
+  for (int l = 1; l < 16; ++l) total += m[l];
+  return total;
+}
+
+// The same for n <= 16 vectors (the rest taken as zero), as n floats.
+inline void SumLanes(const v16* v, int n, float* out) {
+  v16 m[16];
+  for (int i = 0; i < 16; ++i) m[i] = i < n ? v[i] : v16{};
+  const v16 total = SumLanes16(m);
+  for (int i = 0; i < n; ++i) out[i] = total[i];
+}
+
+void FoldLanes(const LaneGrads& lg, Grads& g) {
+  for (int k = 0; k < kFeatures; ++k) {
+    g.w1[k][0] = SumLanes16(lg.w1[k]);
+    g.w1[k][1] = SumLanes16(lg.w1[k] + 16);
+  }
+  g.b1[0] = SumLanes16(lg.b1);
+  g.b1[1] = SumLanes16(lg.b1 + 16);
+  for (int j = 0; j < kH1; ++j) g.w2[j] = SumLanes16(lg.w2[j]);
+  g.b2 = SumLanes16(lg.b2);
+  for (int i = 0; i < 2; ++i) SumLanes(lg.a1[i], kHA, reinterpret_cast<float*>(&g.a1[i]));
+  SumLanes(lg.c1, kHA, reinterpret_cast<float*>(&g.c1));
+  for (int j = 0; j < kHA; ++j) g.a2[j] = SumLanes16(lg.a2[j]);
+  g.c2 = SumLanes16(lg.c2);
+}
+
+// acc[a][b] += sum over the listed rows of p[row][a0 + a] * q[row][b0 + b], for an A x B tile of
+// lane accumulators (p rows of stride sp vectors, q rows of stride sq vectors).
+template <int A, int B>
+inline void OuterTile(v16* acc, int ld, const v16* p, int sp, int a0, const v16* q, int sq, int b0, const int* rows,
+                      int count) {
+  v16 t[A][B];
+  for (int a = 0; a < A; ++a)
+    for (int b = 0; b < B; ++b) t[a][b] = acc[a * ld + b];
+  for (int i = 0; i < count; ++i) {
+    const v16* pr = p + rows[i] * sp + a0;
+    const v16* qr = q + rows[i] * sq + b0;
+    v16 qv[B];
+    for (int b = 0; b < B; ++b) qv[b] = qr[b];
+    for (int a = 0; a < A; ++a) {
+      const v16 pv = pr[a];
+      for (int b = 0; b < B; ++b) t[a][b] += pv * qv[b];
     }
   }
+  for (int a = 0; a < A; ++a)
+    for (int b = 0; b < B; ++b) acc[a * ld + b] = t[a][b];
+}
+
+// Backward over samples [s0, s1) of one group, adding the weight gradients to g: per block, the
+// activations are recomputed (cheaper than storing them in the forward call and reading them
+// back), the output and hidden gradients computed lane-wise, and the weight gradients added to
+// per-lane accumulators in register tiles; the lanes are summed once per chunk.
+template <bool kRelu>
+void BackwardChunk(const Weights& w, const float* obs, const float* dfeat, int64_t s0, int64_t s1, Grads& g) {
+  const float *W2 = w.W2(), *A2 = w.A2();
+  const v16 one = Splat<v16>(1.0f), zero = {};
+  LaneInput in;
+  LaneActivations act;
+  v16 feat[kFeat], df[kFeat];
+  v16 dz[kRows][kE], dh[kRows][kH1], xs[kRows][kFeatures];
+  v16 dza[kSlots][kEA], dua[kSlots][kHA];
+  auto lg = std::make_unique<LaneGrads>();
+  std::memset(lg.get(), 0, sizeof(LaneGrads));
+  for (int64_t b0 = s0; b0 < s1; b0 += kLanes) {
+    const int n = static_cast<int>(std::min<int64_t>(kLanes, s1 - b0));
+    LoadLanes(obs + b0 * kObs, n, in);
+    ForwardLanes<kRelu>(w, in, feat, &act);
+    LoadTransposed(dfeat + b0 * kFeat, n, kFeat, kFeat, df, kFeat);
+
+    // Object rows: the max pool's gradient is shared equally among tied rows.
+    v16 dmax[kE];
+    for (int u = 0; u < kE; ++u) {
+      v16 ties = {};
+      for (int r = 0; r < kRows; ++r)
+        if (in.row_any[r]) ties += (in.present[r] & (act.z[r][u] == act.mx[u])) ? one : zero;
+      dmax[u] = df[kE + u] / (ties > zero ? ties : one);
+    }
+    int rows[kRows], count = 0;
+    for (int r = 0; r < kRows; ++r) {
+      if (!in.row_any[r]) continue;
+      rows[count++] = r;
+      const v16i p = in.present[r];
+      for (int u = 0; u < kE; ++u) {
+        const v16 z = act.z[r][u];
+        const v16 d = (df[u] + (z == act.mx[u] ? dmax[u] : zero)) * Slope<kRelu>(z);
+        dz[r][u] = p ? d : zero;
+      }
+      for (int half = 0; half < 2; ++half) {
+        v16 acc[16] = {};
+        for (int u = 0; u < kE; ++u) {
+          const v16 d = dz[r][u];
+          for (int j = 0; j < 16; ++j) acc[j] += d * W2[(16 * half + j) * kE + u];
+        }
+        for (int j = 0; j < 16; ++j) dh[r][16 * half + j] = acc[j] * Slope<kRelu>(act.h[r][16 * half + j]);
+      }
+      for (int k = 0; k < kFeatures; ++k) xs[r][k] = in.x[r * kFeatures + k];
+    }
+    // W2 [j][u] += h[j] dz[u];  W1 [k][j] += x[k] dh[j];  biases.
+    for (int j0 = 0; j0 < kH1; j0 += 4)
+      for (int u0 = 0; u0 < kE; u0 += 4)
+        OuterTile<4, 4>(&lg->w2[j0][u0], kE, &act.h[0][0], kH1, j0, &dz[0][0], kE, u0, rows, count);
+    for (int k0 = 0; k0 < kFeatures; k0 += 3)
+      for (int j0 = 0; j0 < kH1; j0 += 4)
+        OuterTile<3, 4>(&lg->w1[k0][j0], kH1, &xs[0][0], kFeatures, k0, &dh[0][0], kH1, j0, rows, count);
+    for (int i = 0; i < count; ++i) {
+      const int r = rows[i];
+      for (int j = 0; j < kH1; ++j) lg->b1[j] += dh[r][j];
+      for (int u = 0; u < kE; ++u) lg->b2[u] += dz[r][u];
+    }
+
+    // Action rows.
+    for (int a = 0; a < kSlots; ++a) {
+      for (int v = 0; v < kEA; ++v) dza[a][v] = df[2 * kE + a * kEA + v] * Slope<kRelu>(act.za[a][v]);
+      for (int j = 0; j < kHA; ++j) {
+        v16 acc = {};
+        for (int v = 0; v < kEA; ++v) acc += dza[a][v] * A2[j * kEA + v];
+        dua[a][j] = acc * Slope<kRelu>(act.u[a][j]);
+      }
+    }
+    static constexpr int kAllSlots[kSlots] = {0, 1, 2, 3, 4, 5, 6};
+    for (int j0 = 0; j0 < kHA; j0 += 4)
+      for (int v0 = 0; v0 < kEA; v0 += 4)
+        OuterTile<4, 4>(&lg->a2[j0][v0], kEA, &act.u[0][0], kHA, j0, &dza[0][0], kEA, v0, kAllSlots, kSlots);
+    for (int a = 0; a < kSlots; ++a) {
+      const v16 p0 = in.x[kActionsAt + 2 * a], p1 = in.x[kActionsAt + 2 * a + 1];
+      for (int j = 0; j < kHA; ++j) {
+        lg->a1[0][j] += p0 * dua[a][j];
+        lg->a1[1][j] += p1 * dua[a][j];
+        lg->c1[j] += dua[a][j];
+      }
+      for (int v = 0; v < kEA; ++v) lg->c2[v] += dza[a][v];
+    }
+  }
+  Grads chunk;
+  FoldLanes(*lg, chunk);
+  g.Add(chunk);
 }
 
 void WriteGrads(const Grads& g, float* w1, float* b1, float* w2, float* b2, float* a1, float* c1, float* a2,
@@ -524,9 +649,9 @@ ffi::Error Encode(ffi::ThreadPool pool, int64_t relu, ffi::Buffer<ffi::F32> obs,
     const float* og = o + g * l.samples * kObs;
     float* fg = feat + g * l.samples * kFeat;
     if (relu) {
-      ForwardChunk<true>(weights[g], og, fg, nullptr, nullptr, s0, s1);
+      ForwardChunk<true>(weights[g], og, fg, s0, s1);
     } else {
-      ForwardChunk<false>(weights[g], og, fg, nullptr, nullptr, s0, s1);
+      ForwardChunk<false>(weights[g], og, fg, s0, s1);
     }
   };
   ParallelFor(pool, l.groups * per_group, body);
@@ -612,19 +737,23 @@ void TowerChunk(const Weights& w, const float* obs, const float* m0k, const floa
                 const float* m1k, const float* m1b, int64_t h1, const float* head_k, const float* head_b,
                 int64_t outputs, float* out, int64_t s0, int64_t s1) {
   constexpr int kHidden = kRelu ? 2 : 1;
-  std::vector<float> buffer(kTile * (kFeat + h0 + h1 + kColumns));
+  std::vector<float> buffer(kLanes * kFeat + kTile * (h0 + h1 + kColumns));
   float* feat = buffer.data();
-  float* x0 = feat + kTile * kFeat;
+  float* x0 = feat + kLanes * kFeat;
   float* x1 = x0 + kTile * h0;
   float* y = x1 + kTile * h1;
-  for (int64_t t = s0; t < s1; t += kTile) {
-    const int64_t rows = std::min<int64_t>(kTile, s1 - t);
-    if (rows < kTile) std::memset(feat, 0, sizeof(float) * kTile * kFeat);
-    ForwardChunk<kRelu>(w, obs + t * kObs, feat, nullptr, nullptr, 0, rows);
-    DenseTile<kHidden>(feat, kFeat, m0k, h0, m0b, h0, x0);
-    DenseTile<kHidden>(x0, h0, m1k, h1, m1b, h1, x1);
-    DenseTile<0>(x1, h1, head_k, kColumns, head_b, kColumns, y);
-    for (int64_t r = 0; r < rows; ++r) std::memcpy(out + (t + r) * outputs, y + r * kColumns, sizeof(float) * outputs);
+  for (int64_t t = s0; t < s1; t += kLanes) {
+    const int64_t n = std::min<int64_t>(kLanes, s1 - t);
+    if (n < kLanes) std::memset(feat, 0, sizeof(float) * kLanes * kFeat);
+    ForwardChunk<kRelu>(w, obs + t * kObs, feat, 0, n);
+    for (int64_t t8 = 0; t8 < n; t8 += kTile) {
+      const int64_t rows = std::min<int64_t>(kTile, n - t8);
+      DenseTile<kHidden>(feat + t8 * kFeat, kFeat, m0k, h0, m0b, h0, x0);
+      DenseTile<kHidden>(x0, h0, m1k, h1, m1b, h1, x1);
+      DenseTile<0>(x1, h1, head_k, kColumns, head_b, kColumns, y);
+      for (int64_t r = 0; r < rows; ++r)
+        std::memcpy(out + (t + t8 + r) * outputs, y + r * kColumns, sizeof(float) * outputs);
+    }
   }
 }
 
