@@ -152,3 +152,24 @@ def test_train_is_vmappable_over_seeds():
     np.testing.assert_allclose(np.asarray(leaf_vmapped), np.asarray(jax.tree.leaves(single.runner.params)[0]),
                                rtol=1e-4, atol=1e-6)
     assert not np.allclose(np.asarray(jax.tree.leaves(states.runner.params)[0][1]), np.asarray(leaf_vmapped))
+
+
+def test_reusing_the_first_reset_changes_no_trajectory():
+    """The real env declares RESET_IGNORES_KEY, so `make_play` reuses each env's first reset at
+    every restart instead of resetting again: the trajectory must be the same, bit for bit, as
+    the general path (the same env without the declaration), over episodes that end both ways."""
+    import types
+
+    from vsfl.game import env as real_env
+
+    assert real_env.RESET_IGNORES_KEY
+    general = types.SimpleNamespace(reset_to_level=real_env.reset_to_level, step=real_env.step)
+    env_params = CONFIG.env_params()
+    levels = levels_of(UNSOLVABLE, SOLVABLE, SOLVABLE, UNSOLVABLE)
+    key = jax.random.PRNGKey(11)
+    trajectories = [jax.jit(make_play(env_params, NETWORKS, 90, env=env))(PARAMS, key, levels)
+                    for env in (real_env, general)]
+    (fixed, fixed_last), (plain, plain_last) = trajectories
+    assert int(jnp.sum(fixed.truncated)) > 0 and int(jnp.sum(fixed.terminated)) > 0
+    for a, b in zip(jax.tree.leaves((fixed, fixed_last)), jax.tree.leaves((plain, plain_last)), strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -94,6 +94,11 @@ def observe(state: EnvState) -> jnp.ndarray:
     return rules.observation(state.level, state.physics.block_active, state.physics.position)
 
 
+RESET_IGNORES_KEY = True
+"""`reset_to_level` is a function of the level alone (the key is unused): callers such as
+`vsfl.ppo.rollout.make_play` may compute a level's reset once and reuse it."""
+
+
 def reset_to_level(key: jax.Array, level: LevelArrays, params: EnvParams) -> tuple[jnp.ndarray, EnvState]:
     """Start an episode on `level`. The key is unused (the game is deterministic) but kept for
     the gymnax signature."""

@@ -8,7 +8,9 @@ The auto-reset is done here (with the env's `step` and `reset_to_level`) rather 
 bootstrap (`gae.py`).
 
 The env is any object with the functions of `vsfl.game.env` (`reset_to_level`, `step`); the
-default is that module.
+default is that module. An env whose `RESET_IGNORES_KEY` is True (that module's is) promises that
+a reset depends on the level alone; without a level source its resets are then computed once,
+before the steps, instead of at every step where an episode ends.
 """
 
 from __future__ import annotations
@@ -99,9 +101,17 @@ def make_play(env_params, networks: Networks, num_steps: int, *, record: bool = 
         reset_key, key = jax.random.split(key)
         obs, state = batched_reset(jax.random.split(reset_key, num_envs), levels, env_params)
         zeros = jnp.zeros((num_envs,), jnp.float32)
+        # Every env restarts on its own level: with a key-independent reset, the restart is the
+        # first reset itself (the level leaves are the same arrays, so selecting them is free).
+        fixed_reset = (obs, state) if resample is None and getattr(env, "RESET_IGNORES_KEY", False) else None
 
         def one_step(carry, step_key):
             obs, state, episode_return, episode_length = carry
+            if resample is None and hasattr(state, "level"):
+                # Without a level source every env stays on its level: taking the level from
+                # `levels` (loop-invariant) instead of the carry lets XLA compute what depends
+                # on the level alone (action points, block rows) once, outside the loop.
+                state = state.replace(level=levels)
             act_key, env_key, reset_key, level_key = jax.random.split(step_key, 4)
             # ACT
             logits = networks.inference_logits(params, obs)
@@ -124,6 +134,8 @@ def make_play(env_params, networks: Networks, num_steps: int, *, record: bool = 
 
             # AUTO-RESET the envs whose episode ended (only computed on steps where one did).
             def reset_done():
+                if fixed_reset is not None:
+                    return _select(done, fixed_reset, (next_obs, next_state))
                 if resample is None:
                     reset_levels = levels
                 else:

@@ -125,9 +125,9 @@ def encode(weights: tuple, obs: jnp.ndarray, relu: bool = False) -> jnp.ndarray:
 
 def supports_tower(widths: tuple[int, int, int, int], mlp_hidden: tuple[int, ...], outputs: int) -> bool:
     """Whether `tower_forward` computes a tower of these encoder widths, MLP widths and outputs:
-    the default encoders, two hidden layers of multiples of 32, at most 32 outputs."""
-    return (supports(widths) and len(mlp_hidden) == 2 and all(h % 32 == 0 and h > 0 for h in mlp_hidden)
-            and 1 <= outputs <= 32)
+    the default encoders, two hidden layers of multiples of 16, at most 16 outputs."""
+    return (supports(widths) and len(mlp_hidden) == 2 and all(h % 16 == 0 and h > 0 for h in mlp_hidden)
+            and 1 <= outputs <= 16)
 
 
 def tower_forward(encoder_weights: tuple, mlp_weights: tuple, obs: jnp.ndarray, relu: bool = False) -> jnp.ndarray:

@@ -22,7 +22,7 @@
 //   vsfl_tower_forward (obs, the 8 weights, mlp_0 kernel [G.., 144, h0], bias [G.., h0],
 //                     mlp_1 kernel [G.., h0, h1], bias, head kernel [G.., h1, outputs], bias)
 //                     -> outputs [G.., B, outputs]: the activation after each hidden layer, a
-//                     linear head; h0, h1 multiples of 32, outputs <= 32
+//                     linear head; h0, h1 multiples of 16, outputs <= 16
 // The observation gets no gradient (it is data). Ties in the max pool share the gradient
 // equally among the tied rows, as jnp.max does.
 //
@@ -696,38 +696,30 @@ ffi::Error EncodeBwd(ffi::ThreadPool pool, int64_t relu, ffi::Buffer<ffi::F32> o
 
 // ---------------------------------------------------------------------------------------------
 // The whole tower, forward only (inference: the rollout's actor, the critic of visited states):
-// encoder features, then the MLP of two hidden layers and the head, in tiles of kTile samples.
+// encoder features, then the MLP of two hidden layers and the head, all on lane blocks (the
+// features come out of the encoders with one sample per lane, so every layer is a full-width
+// multiply-add by a broadcast weight and needs no transpose until the outputs are stored).
 
-constexpr int kTile = 8;        // samples per tile: 8 rows x 32 columns = 16 vector accumulators
-constexpr int kColumns = 32;    // output columns per block (two vectors)
+constexpr int kColumns = 16;             // the head is computed as 16 outputs (zero-padded)
 constexpr int64_t kInferenceChunk = 32;  // samples per work item
 
-// y[r, :N] = act(b + x[r, :K] @ W) for the kTile rows of x ([kTile, K]); W is [K, ldw] with
-// N <= ldw, N a multiple of kColumns; y is [kTile, N].
+// y[j] = act(b[j] + sum_k x[k] W[k][j]) for j < N (a multiple of 16), one sample per lane;
+// W is [K, ldw] row-major.
 template <int kActivation>  // 0: none, 1: tanh, 2: relu
-void DenseTile(const float* x, int64_t K, const float* W, int64_t ldw, const float* b, int64_t N, float* y) {
-  for (int64_t n = 0; n < N; n += kColumns) {
-    v16 acc[kTile][2];
-    const v16 b0 = Load<v16>(b + n), b1 = Load<v16>(b + n + 16);
-    for (int r = 0; r < kTile; ++r) {
-      acc[r][0] = b0;
-      acc[r][1] = b1;
-    }
+void DenseLanes(const v16* x, int64_t K, const float* W, int64_t ldw, const float* b, int64_t N, v16* y) {
+  for (int64_t j0 = 0; j0 < N; j0 += 16) {
+    v16 acc[16];
+    for (int j = 0; j < 16; ++j) acc[j] = Splat<v16>(b[j0 + j]);
     for (int64_t k = 0; k < K; ++k) {
-      const v16 w0 = Load<v16>(W + k * ldw + n), w1 = Load<v16>(W + k * ldw + n + 16);
-      for (int r = 0; r < kTile; ++r) {
-        const float xv = x[r * K + k];
-        acc[r][0] += xv * w0;
-        acc[r][1] += xv * w1;
-      }
+      const v16 xk = x[k];
+      const float* w = W + k * ldw + j0;
+      for (int j = 0; j < 16; ++j) acc[j] += xk * w[j];
     }
-    for (int r = 0; r < kTile; ++r) {
-      for (int j = 0; j < 2; ++j) {
-        v16 v = acc[r][j];
-        if constexpr (kActivation == 1) v = Activate<false>(v);
-        if constexpr (kActivation == 2) v = Activate<true>(v);
-        Store(y + r * N + n + 16 * j, v);
-      }
+    for (int j = 0; j < 16; ++j) {
+      v16 v = acc[j];
+      if constexpr (kActivation == 1) v = Activate<false>(v);
+      if constexpr (kActivation == 2) v = Activate<true>(v);
+      y[j0 + j] = v;
     }
   }
 }
@@ -737,23 +729,18 @@ void TowerChunk(const Weights& w, const float* obs, const float* m0k, const floa
                 const float* m1k, const float* m1b, int64_t h1, const float* head_k, const float* head_b,
                 int64_t outputs, float* out, int64_t s0, int64_t s1) {
   constexpr int kHidden = kRelu ? 2 : 1;
-  std::vector<float> buffer(kLanes * kFeat + kTile * (h0 + h1 + kColumns));
-  float* feat = buffer.data();
-  float* x0 = feat + kLanes * kFeat;
-  float* x1 = x0 + kTile * h0;
-  float* y = x1 + kTile * h1;
+  LaneInput in;
+  v16 feat[kFeat], y[kColumns];
+  std::vector<v16> x0(h0), x1(h1);
   for (int64_t t = s0; t < s1; t += kLanes) {
-    const int64_t n = std::min<int64_t>(kLanes, s1 - t);
-    if (n < kLanes) std::memset(feat, 0, sizeof(float) * kLanes * kFeat);
-    ForwardChunk<kRelu>(w, obs + t * kObs, feat, 0, n);
-    for (int64_t t8 = 0; t8 < n; t8 += kTile) {
-      const int64_t rows = std::min<int64_t>(kTile, n - t8);
-      DenseTile<kHidden>(feat + t8 * kFeat, kFeat, m0k, h0, m0b, h0, x0);
-      DenseTile<kHidden>(x0, h0, m1k, h1, m1b, h1, x1);
-      DenseTile<0>(x1, h1, head_k, kColumns, head_b, kColumns, y);
-      for (int64_t r = 0; r < rows; ++r)
-        std::memcpy(out + (t + t8 + r) * outputs, y + r * kColumns, sizeof(float) * outputs);
-    }
+    const int n = static_cast<int>(std::min<int64_t>(kLanes, s1 - t));
+    LoadLanes(obs + t * kObs, n, in);
+    ForwardLanes<kRelu>(w, in, feat, nullptr);
+    DenseLanes<kHidden>(feat, kFeat, m0k, h0, m0b, h0, x0.data());
+    DenseLanes<kHidden>(x0.data(), h0, m1k, h1, m1b, h1, x1.data());
+    DenseLanes<0>(x1.data(), h1, head_k, kColumns, head_b, kColumns, y);
+    Transpose16(y);
+    for (int r = 0; r < n; ++r) std::memcpy(out + (t + r) * outputs, &y[r], sizeof(float) * outputs);
   }
 }
 
@@ -773,7 +760,7 @@ ffi::Error TowerForward(ffi::ThreadPool pool, int64_t relu, ffi::Buffer<ffi::F32
   if (d0[d0.size() - 2] != kFeat || d1[d1.size() - 2] != h0 || dh[dh.size() - 2] != h1 || h0 % kColumns ||
       h1 % kColumns || outputs < 1 || outputs > kColumns)
     return ffi::Error::InvalidArgument(
-        "vsfl_tower_forward: the MLP must be 144 -> h0 -> h1 -> outputs, h0 and h1 multiples of 32, outputs <= 32");
+        "vsfl_tower_forward: the MLP must be 144 -> h0 -> h1 -> outputs, h0 and h1 multiples of 16, outputs <= 16");
   // The head padded to kColumns outputs with zero columns, per group.
   std::vector<float> head(l.groups * (h1 + 1) * kColumns, 0.0f);
   for (int64_t g = 0; g < l.groups; ++g) {
