@@ -141,7 +141,7 @@ def test_narrow_affine_has_the_gradients_of_a_dense_layer(outputs_):
     def loss(affine, x, kernel, bias):
         return jnp.sum(jnp.tanh(affine(x, kernel, bias)) * weights)
 
-    plain = lambda x, k, b: jnp.dot(x, k) + b  # noqa: E731
+    plain = lambda x, k, b: jnp.dot(x, k) + b
     for affine in (narrow_affine, plain):
         assert affine(x[0], kernel[0], bias[0]).shape == (5, 6, outputs_)
     want = jax.vmap(jax.value_and_grad(lambda *a: loss(plain, *a), argnums=(0, 1, 2)))(x, kernel, bias)
