@@ -155,9 +155,11 @@ def test_train_is_vmappable_over_seeds():
 
 
 def test_reusing_the_first_reset_changes_no_trajectory():
-    """The real env declares RESET_IGNORES_KEY, so `make_play` reuses each env's first reset at
-    every restart instead of resetting again: the trajectory must be the same, bit for bit, as
-    the general path (the same env without the declaration), over episodes that end both ways."""
+    """The real env declares RESET_IGNORES_KEY and max_truncations, so `make_play` reuses each
+    env's first reset at every restart and values the final observations of truncated episodes
+    after the steps: the trajectory must be the same, bit for bit, as the general path (the same
+    env without the declarations), over episodes that end both ways. (Truncation values are
+    defined at truncated steps only.)"""
     import types
 
     from vsfl.game import env as real_env
@@ -170,6 +172,10 @@ def test_reusing_the_first_reset_changes_no_trajectory():
     trajectories = [jax.jit(make_play(env_params, NETWORKS, 90, env=env))(PARAMS, key, levels)
                     for env in (real_env, general)]
     (fixed, fixed_last), (plain, plain_last) = trajectories
-    assert int(jnp.sum(fixed.truncated)) > 0 and int(jnp.sum(fixed.terminated)) > 0
+    assert int(jnp.sum(fixed.truncated)) > 1 and int(jnp.sum(fixed.terminated)) > 0
+    at_truncations = [jnp.where(t.truncated, t.truncation_values, 0.0) for t in (fixed, plain)]
+    np.testing.assert_array_equal(*at_truncations)
+    assert float(jnp.max(jnp.abs(at_truncations[0]))) > 0.0
+    fixed, plain = (t.replace(truncation_values=None) for t in (fixed, plain))
     for a, b in zip(jax.tree.leaves((fixed, fixed_last)), jax.tree.leaves((plain, plain_last)), strict=True):
         np.testing.assert_array_equal(a, b)

@@ -99,6 +99,12 @@ RESET_IGNORES_KEY = True
 `vsfl.ppo.rollout.make_play` may compute a level's reset once and reuse it."""
 
 
+def max_truncations(params: EnvParams, num_steps: int) -> int:
+    """The most episodes one env can truncate in `num_steps` decisions from a reset: a truncated
+    episode lasts exactly `params.max_decisions` decisions (only success ends one sooner)."""
+    return num_steps // params.max_decisions
+
+
 def reset_to_level(key: jax.Array, level: LevelArrays, params: EnvParams) -> tuple[jnp.ndarray, EnvState]:
     """Start an episode on `level`. The key is unused (the game is deterministic) but kept for
     the gymnax signature."""

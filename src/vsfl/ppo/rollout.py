@@ -8,9 +8,15 @@ The auto-reset is done here (with the env's `step` and `reset_to_level`) rather 
 bootstrap (`gae.py`).
 
 The env is any object with the functions of `vsfl.game.env` (`reset_to_level`, `step`); the
-default is that module. An env whose `RESET_IGNORES_KEY` is True (that module's is) promises that
-a reset depends on the level alone; without a level source its resets are then computed once,
-before the steps, instead of at every step where an episode ends.
+default is that module. Two optional declarations of an env make a recorded play cheaper (that
+module makes both):
+
+- `RESET_IGNORES_KEY = True`: a reset depends on the level alone; without a level source the
+  resets are computed once, before the steps, instead of at every step where an episode ends;
+- `max_truncations(env_params, num_steps) -> int`: a bound on the episodes one env can truncate
+  in `num_steps` decisions from a reset; the final observations of truncated episodes are then
+  kept in that many slots per env and valued in one critic call after the steps, instead of a
+  critic call at every step where some env truncates.
 """
 
 from __future__ import annotations
@@ -93,6 +99,8 @@ def make_play(env_params, networks: Networks, num_steps: int, *, record: bool = 
     are static).
     """
     env = env or default_env()
+    bound = getattr(env, "max_truncations", None)
+    final_slots = int(bound(env_params, num_steps)) if record and bound is not None else None
     batched_step = jax.vmap(env.step, in_axes=(0, 0, 0, None))
     batched_reset = jax.vmap(env.reset_to_level, in_axes=(0, 0, None))
 
@@ -104,9 +112,18 @@ def make_play(env_params, networks: Networks, num_steps: int, *, record: bool = 
         # Every env restarts on its own level: with a key-independent reset, the restart is the
         # first reset itself (the level leaves are the same arrays, so selecting them is free).
         fixed_reset = (obs, state) if resample is None and getattr(env, "RESET_IGNORES_KEY", False) else None
+        env_ids = jnp.arange(num_envs)
+        if final_slots is not None:
+            # Final observations of truncated episodes: slot k of env n holds its k-th, taken at
+            # step final_step[k, n] (num_steps while unused).
+            finals = (jnp.zeros((final_slots, num_envs) + obs.shape[1:], obs.dtype),
+                      jnp.full((final_slots, num_envs), num_steps, jnp.int32), jnp.zeros((num_envs,), jnp.int32))
+        else:
+            finals = ()
 
-        def one_step(carry, step_key):
-            obs, state, episode_return, episode_length = carry
+        def one_step(carry, step_key_and_index):
+            obs, state, episode_return, episode_length, finals = carry
+            step_key, step_index = step_key_and_index
             if resample is None and hasattr(state, "level"):
                 # Without a level source every env stays on its level: taking the level from
                 # `levels` (loop-invariant) instead of the carry lets XLA compute what depends
@@ -128,9 +145,19 @@ def make_play(env_params, networks: Networks, num_steps: int, *, record: bool = 
 
             # The value of a truncated episode's last observation, before the reset replaces it.
             # Envs start in step, so truncations come in few steps: skip the critic otherwise.
-            if record:
+            if record and final_slots is None:
                 truncation_value = jax.lax.cond(jnp.any(truncated), lambda: networks.inference_value(params, next_obs),
                                                 lambda: jnp.zeros_like(reward))
+            elif record:
+                truncation_value = None  # valued after the scan
+                if final_slots > 0:
+                    final_obs, final_step, count = finals
+                    slot = jnp.minimum(count, final_slots - 1)
+                    keep = truncated & (count < final_slots)
+                    final_obs = final_obs.at[slot, env_ids].set(
+                        jnp.where(keep[:, None], next_obs, final_obs[slot, env_ids]))
+                    final_step = final_step.at[slot, env_ids].set(jnp.where(keep, step_index, final_step[slot, env_ids]))
+                    finals = (final_obs, final_step, count + keep.astype(jnp.int32))
 
             # AUTO-RESET the envs whose episode ended (only computed on steps where one did).
             def reset_done():
@@ -152,7 +179,7 @@ def make_play(env_params, networks: Networks, num_steps: int, *, record: bool = 
             next_obs, next_state = jax.lax.cond(jnp.any(done), reset_done, lambda: (next_obs, next_state))
             solved = jnp.logical_and(done, info["solved"])
             carry = (next_obs, next_state, jnp.where(done, 0.0, episode_return),
-                     jnp.where(done, 0.0, episode_length))
+                     jnp.where(done, 0.0, episode_length), finals)
             if not record:
                 return carry, Outcomes(terminated=terminated, truncated=truncated, solved=solved)
             # values: filled in after the scan (below).
@@ -163,10 +190,19 @@ def make_play(env_params, networks: Networks, num_steps: int, *, record: bool = 
                               episode_lengths=jnp.where(done, episode_length, 0.0))
             return carry, step
 
-        carry = (obs, state, zeros, zeros)
-        (last_obs, _, _, _), steps = jax.lax.scan(one_step, carry, jax.random.split(key, num_steps))
+        carry = (obs, state, zeros, zeros, finals)
+        xs = (jax.random.split(key, num_steps), jnp.arange(num_steps, dtype=jnp.int32))
+        (last_obs, _, _, _, finals), steps = jax.lax.scan(one_step, carry, xs)
         if not record:
             return steps, None
+        if final_slots is not None:
+            truncation_values = jnp.zeros(steps.rewards.shape, jnp.float32)
+            if final_slots > 0:
+                final_obs, final_step, _ = finals
+                final_values = networks.inference_value(params, final_obs.reshape((-1,) + final_obs.shape[2:]))
+                truncation_values = truncation_values.at[final_step, env_ids[None, :]].set(
+                    final_values.reshape(final_step.shape), mode="drop")
+            steps = steps.replace(truncation_values=truncation_values)
         # The critic of every visited observation in one batch of T*N, as with the last one: the
         # same values as evaluating it step by step, with large products instead of T small ones.
         values = networks.inference_value(params, steps.obs.reshape((-1,) + steps.obs.shape[2:]))
