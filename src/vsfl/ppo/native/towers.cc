@@ -703,23 +703,36 @@ ffi::Error EncodeBwd(ffi::ThreadPool pool, int64_t relu, ffi::Buffer<ffi::F32> o
 constexpr int kColumns = 16;             // the head is computed as 16 outputs (zero-padded)
 constexpr int64_t kInferenceChunk = 32;  // samples per work item
 
-// y[j] = act(b[j] + sum_k x[k] W[k][j]) for j < N (a multiple of 16), one sample per lane;
-// W is [K, ldw] row-major.
+// y[j] = act(b[j] + sum_k x[k] W[k][j]) for j < N (a multiple of 8), for two lane blocks a and b
+// at once (32 samples): each weight, broadcast once, feeds both blocks, which halves the weight
+// traffic per multiply-add. W is [K, ldw] row-major.
 template <int kActivation>  // 0: none, 1: tanh, 2: relu
-void DenseLanes(const v16* x, int64_t K, const float* W, int64_t ldw, const float* b, int64_t N, v16* y) {
-  for (int64_t j0 = 0; j0 < N; j0 += 16) {
-    v16 acc[16];
-    for (int j = 0; j < 16; ++j) acc[j] = Splat<v16>(b[j0 + j]);
+void DenseLanes(const v16* xa, const v16* xb, int64_t K, const float* W, int64_t ldw, const float* b, int64_t N,
+                v16* ya, v16* yb) {
+  constexpr int kCols = 8;
+  for (int64_t j0 = 0; j0 < N; j0 += kCols) {
+    v16 acc_a[kCols], acc_b[kCols];
+    for (int j = 0; j < kCols; ++j) acc_a[j] = acc_b[j] = Splat<v16>(b[j0 + j]);
     for (int64_t k = 0; k < K; ++k) {
-      const v16 xk = x[k];
+      const v16 xka = xa[k], xkb = xb[k];
       const float* w = W + k * ldw + j0;
-      for (int j = 0; j < 16; ++j) acc[j] += xk * w[j];
+      for (int j = 0; j < kCols; ++j) {
+        acc_a[j] += xka * w[j];
+        acc_b[j] += xkb * w[j];
+      }
     }
-    for (int j = 0; j < 16; ++j) {
-      v16 v = acc[j];
-      if constexpr (kActivation == 1) v = Activate<false>(v);
-      if constexpr (kActivation == 2) v = Activate<true>(v);
-      y[j0 + j] = v;
+    for (int j = 0; j < kCols; ++j) {
+      v16 va = acc_a[j], vb = acc_b[j];
+      if constexpr (kActivation == 1) {
+        va = Activate<false>(va);
+        vb = Activate<false>(vb);
+      }
+      if constexpr (kActivation == 2) {
+        va = Activate<true>(va);
+        vb = Activate<true>(vb);
+      }
+      ya[j0 + j] = va;
+      yb[j0 + j] = vb;
     }
   }
 }
@@ -730,17 +743,23 @@ void TowerChunk(const Weights& w, const float* obs, const float* m0k, const floa
                 int64_t outputs, float* out, int64_t s0, int64_t s1) {
   constexpr int kHidden = kRelu ? 2 : 1;
   LaneInput in;
-  v16 feat[kFeat], y[kColumns];
-  std::vector<v16> x0(h0), x1(h1);
-  for (int64_t t = s0; t < s1; t += kLanes) {
-    const int n = static_cast<int>(std::min<int64_t>(kLanes, s1 - t));
-    LoadLanes(obs + t * kObs, n, in);
-    ForwardLanes<kRelu>(w, in, feat, nullptr);
-    DenseLanes<kHidden>(feat, kFeat, m0k, h0, m0b, h0, x0.data());
-    DenseLanes<kHidden>(x0.data(), h0, m1k, h1, m1b, h1, x1.data());
-    DenseLanes<0>(x1.data(), h1, head_k, kColumns, head_b, kColumns, y);
-    Transpose16(y);
-    for (int r = 0; r < n; ++r) std::memcpy(out + (t + r) * outputs, &y[r], sizeof(float) * outputs);
+  v16 feat[2][kFeat], y[2][kColumns];
+  std::vector<v16> x0(2 * h0), x1(2 * h1);
+  for (int64_t t = s0; t < s1; t += 2 * kLanes) {
+    int n[2];
+    for (int half = 0; half < 2; ++half) {
+      n[half] = static_cast<int>(std::clamp<int64_t>(s1 - t - half * kLanes, 0, kLanes));
+      LoadLanes(obs + (t + half * kLanes) * kObs, n[half], in);
+      ForwardLanes<kRelu>(w, in, feat[half], nullptr);
+    }
+    DenseLanes<kHidden>(feat[0], feat[1], kFeat, m0k, h0, m0b, h0, x0.data(), x0.data() + h0);
+    DenseLanes<kHidden>(x0.data(), x0.data() + h0, h0, m1k, h1, m1b, h1, x1.data(), x1.data() + h1);
+    DenseLanes<0>(x1.data(), x1.data() + h1, h1, head_k, kColumns, head_b, kColumns, y[0], y[1]);
+    for (int half = 0; half < 2; ++half) {
+      Transpose16(y[half]);
+      for (int r = 0; r < n[half]; ++r)
+        std::memcpy(out + (t + half * kLanes + r) * outputs, &y[half][r], sizeof(float) * outputs);
+    }
   }
 }
 
