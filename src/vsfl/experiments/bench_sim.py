@@ -113,9 +113,12 @@ def bench_env(batch: int, decisions: int, repeats: int, seed: int = 0, kernel: s
     params = E.EnvParams(kernel=kernel)
     level = from_level(template())
 
-    def frames_of_rollout(key, state):
+    def frames_of_rollout(key, state, env_level):
         def body(carry, key):
             state, frames = carry
+            # The env's level from the loop-invariant argument, as `vsfl.ppo.rollout.make_play`
+            # does: what depends on the level alone is computed once, outside the loop.
+            state = state.replace(level=env_level)
             k_act, k_step = jax.random.split(key)
             action = jax.random.randint(k_act, (), 0, C.NUM_ACTIONS)
             _obs, new_state, _, term, trunc, _info = E.step(k_step, state, action, params)
@@ -133,14 +136,15 @@ def bench_env(batch: int, decisions: int, repeats: int, seed: int = 0, kernel: s
     devices = jax.local_device_count()
     keys = jax.random.split(jax.random.PRNGKey(seed), batch)
     _, states = jax.vmap(lambda k: E.reset_to_level(k, level, params))(keys)
+    levels = states.level
     use_pmap = devices > 1 and batch % devices == 0
     if use_pmap:
         run = jax.pmap(jax.vmap(frames_of_rollout))
-        keys, states = _shard(keys, devices), _shard(states, devices)
+        keys, states, levels = _shard(keys, devices), _shard(states, devices), _shard(levels, devices)
     else:
         run = jax.jit(jax.vmap(frames_of_rollout))
     start = time.perf_counter()
-    states, _frames = jax.block_until_ready(run(keys, states))
+    states, _frames = jax.block_until_ready(run(keys, states, levels))
     compile_s = time.perf_counter() - start
     holder = {"s": states, "frames": [], "calls": 0}
     fresh_keys = jax.jit(lambda i: jax.random.split(jax.random.fold_in(jax.random.PRNGKey(seed), i), batch))
@@ -149,7 +153,7 @@ def bench_env(batch: int, decisions: int, repeats: int, seed: int = 0, kernel: s
         holder["calls"] += 1
         keys = fresh_keys(holder["calls"])
         keys = _shard(keys, devices) if use_pmap else keys
-        holder["s"], frames = run(keys, holder["s"])
+        holder["s"], frames = run(keys, holder["s"], levels)
         holder["frames"].append(frames)
         return holder["s"]
 
