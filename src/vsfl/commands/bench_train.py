@@ -9,7 +9,8 @@ import typer
 
 
 def bench_train(
-    repeats: int = typer.Option(3, min=1, help="Timed calls per vsfl figure (the median is reported)."),
+    repeats: int = typer.Option(3, min=1, help="Timed calls per vsfl figure (the median is reported; "
+                                               "the rollout, ~0.1 s a call, is timed over 5x as many)."),
     baseline_iterations: int = typer.Option(3, min=1, help="Timed SB3 iterations (after one warm-up)."),
     baseline_processes: int = typer.Option(0, min=0, help="SB3 env worker processes (0: all 64 envs in-process)."),
     skip_baseline: bool = typer.Option(False, help="Measure vsfl only (no torch needed)."),

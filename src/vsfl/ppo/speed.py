@@ -80,6 +80,11 @@ def update_flops(config: PPOConfig) -> float:
     return per_sample * config.batch_size * config.update_epochs
 
 
+ROLLOUT_REPEATS_PER_REPEAT = 5
+"""The rollout phase is timed over this many times `repeats` calls (median): one takes ~0.1 s on
+the 2-core machine, where single calls vary by +-30%."""
+
+
 def measure_ours(config: PPOConfig | None = None, repeats: int = 3, log: Callable[[str], None] = print) -> dict:
     """Per-phase speed of vsfl's PPO at `config` (default Table C.1) on the template."""
     config = config or PPOConfig()
@@ -93,7 +98,9 @@ def measure_ours(config: PPOConfig | None = None, repeats: int = 3, log: Callabl
     log("ours: compiling the rollout")
     traj, last_value = jax.block_until_ready(play(runner.params, jax.random.PRNGKey(2), levels))
     keys = iter(jax.random.split(jax.random.PRNGKey(3), 1000))
-    rollout_s = statistics.median(timed(lambda: play(runner.params, next(keys), levels), repeats))
+    # A rollout takes ~0.1 s: time ROLLOUT_REPEATS_PER_REPEAT times as many calls as of the others.
+    rollout_s = statistics.median(timed(lambda: play(runner.params, next(keys), levels),
+                                        repeats * ROLLOUT_REPEATS_PER_REPEAT))
 
     advantages, returns = gae(traj.rewards, traj.values, traj.terminated, traj.truncated, traj.truncation_values,
                               last_value, config.gamma, config.gae_lambda)
