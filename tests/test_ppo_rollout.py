@@ -154,7 +154,8 @@ def test_train_is_vmappable_over_seeds():
     assert not np.allclose(np.asarray(jax.tree.leaves(states.runner.params)[0][1]), np.asarray(leaf_vmapped))
 
 
-def test_reusing_the_first_reset_changes_no_trajectory():
+@pytest.mark.parametrize("with_level_source", [False, True])
+def test_reusing_the_first_reset_changes_no_trajectory(with_level_source):
     """The real env declares RESET_IGNORES_KEY and max_truncations, so `make_play` reuses each
     env's first reset at every restart and values the final observations of truncated episodes
     after the steps: the trajectory must be the same, bit for bit, as the general path (the same
@@ -169,8 +170,12 @@ def test_reusing_the_first_reset_changes_no_trajectory():
     env_params = CONFIG.env_params()
     levels = levels_of(UNSOLVABLE, SOLVABLE, SOLVABLE, UNSOLVABLE)
     key = jax.random.PRNGKey(11)
-    trajectories = [jax.jit(make_play(env_params, NETWORKS, 90, env=env))(PARAMS, key, levels)
-                    for env in (real_env, general)]
+    pool = levels_of(UNSOLVABLE, SOLVABLE)
+    # With a level source, each new episode draws its level (no reset is reused, but the
+    # truncation slots still apply).
+    resample = (lambda k: jax.tree.map(lambda x: x[jax.random.randint(k, (), 0, 2)], pool)) if with_level_source else None
+    trajectories = [jax.jit(lambda p, k, lv, env=env: make_play(env_params, NETWORKS, 90, env=env)(p, k, lv, resample))(
+                        PARAMS, key, levels) for env in (real_env, general)]
     (fixed, fixed_last), (plain, plain_last) = trajectories
     assert int(jnp.sum(fixed.truncated)) > 1 and int(jnp.sum(fixed.terminated)) > 0
     at_truncations = [jnp.where(t.truncated, t.truncation_values, 0.0) for t in (fixed, plain)]
