@@ -143,8 +143,9 @@ def make_play(env_params, networks: Networks, num_steps: int, *, record: bool = 
             episode_return = episode_return + reward
             episode_length = episode_length + 1.0
 
-            # The value of a truncated episode's last observation, before the reset replaces it.
-            # Envs start in step, so truncations come in few steps: skip the critic otherwise.
+            # The value of a truncated episode's last observation, which the reset replaces: with
+            # truncation slots, the observation is kept and valued after the scan; otherwise the
+            # critic runs on the steps where some env truncated (envs start in step: few steps).
             if record and final_slots is None:
                 truncation_value = jax.lax.cond(jnp.any(truncated), lambda: networks.inference_value(params, next_obs),
                                                 lambda: jnp.zeros_like(reward))
