@@ -452,7 +452,7 @@ void BackwardChunk(const Weights& w, const float* obs, const float* dfeat, int64
   LaneInput in;
   LaneActivations act;
   v16 feat[kFeat], df[kFeat];
-  v16 dz[kRows][kE], dh[kRows][kH1], xs[kRows][kFeatures];
+  v16 dz[kRows][kE], dh[kRows][kH1];
   v16 dza[kSlots][kEA], dua[kSlots][kHA];
   auto lg = std::make_unique<LaneGrads>();
   std::memset(lg.get(), 0, sizeof(LaneGrads));
@@ -488,7 +488,6 @@ void BackwardChunk(const Weights& w, const float* obs, const float* dfeat, int64
         }
         for (int j = 0; j < 16; ++j) dh[r][16 * half + j] = acc[j] * Slope<kRelu>(act.h[r][16 * half + j]);
       }
-      for (int k = 0; k < kFeatures; ++k) xs[r][k] = in.x[r * kFeatures + k];
     }
     // W2 [j][u] += h[j] dz[u];  W1 [k][j] += x[k] dh[j];  biases.
     for (int j0 = 0; j0 < kH1; j0 += 4)
@@ -496,7 +495,7 @@ void BackwardChunk(const Weights& w, const float* obs, const float* dfeat, int64
         OuterTile<4, 4>(&lg->w2[j0][u0], kE, &act.h[0][0], kH1, j0, &dz[0][0], kE, u0, rows, count);
     for (int k0 = 0; k0 < kFeatures; k0 += 3)
       for (int j0 = 0; j0 < kH1; j0 += 4)
-        OuterTile<3, 4>(&lg->w1[k0][j0], kH1, &xs[0][0], kFeatures, k0, &dh[0][0], kH1, j0, rows, count);
+        OuterTile<3, 4>(&lg->w1[k0][j0], kH1, in.x, kFeatures, k0, &dh[0][0], kH1, j0, rows, count);
     for (int i = 0; i < count; ++i) {
       const int r = rows[i];
       for (int j = 0; j < kH1; ++j) lg->b1[j] += dh[r][j];
