@@ -238,3 +238,80 @@ def test_a_bad_network_kernel_is_a_one_line_cli_error(tmp_path):
     errors = [line for line in out.stderr.strip().splitlines() if "error" in line or "Traceback" in line]
     assert len(errors) == 1 and errors[0].startswith("vsfl: error: ") and "unknown network kernel 'bogus'" in errors[0]
     assert out.stderr.strip().splitlines()[-1] == errors[0]  # the last line, no traceback after it
+
+
+# ---- dense-layer weight gradients (vsfl_dense_grads) ----
+
+@pytest.mark.parametrize("samples,fan_in,fan_out", [(5000, 256, 256), (4096, 144, 256), (300, 13, 80), (1, 3, 16)])
+def test_dense_grads_equal_x_transpose_g_and_the_column_sums(samples, fan_in, fan_out):
+    """Tiles of 6 rows x 64 columns with row and column tails, several sample chunks (5000 is two
+    chunks of unequal length), one sample: against float64 products."""
+    rng = np.random.default_rng(samples + fan_in)
+    x = rng.normal(size=(samples, fan_in)).astype(np.float32)
+    g = rng.normal(size=(samples, fan_out)).astype(np.float32)
+    d_kernel, d_bias = jax.jit(native.dense_grads)(jnp.asarray(x), jnp.asarray(g))
+    assert d_kernel.shape == (fan_in, fan_out) and d_bias.shape == (fan_out,)
+    scale = np.sqrt(samples)  # the sums' size; float32 rounding is ~1e-7 of it per term
+    np.testing.assert_allclose(d_kernel, x.astype(np.float64).T @ g.astype(np.float64), rtol=0, atol=2e-5 * scale)
+    np.testing.assert_allclose(d_bias, g.astype(np.float64).sum(0), rtol=0, atol=2e-5 * scale)
+
+
+def test_dense_grads_under_vmap_and_leading_dims_equal_separate_calls():
+    rng = np.random.default_rng(21)
+    x = jnp.asarray(rng.normal(size=(3, 2, 2100, 20)).astype(np.float32))
+    g = jnp.asarray(rng.normal(size=(3, 2, 2100, 32)).astype(np.float32))
+    batched = jax.jit(jax.vmap(native.dense_grads))(x, g)
+    for seed in range(3):
+        separate = native.dense_grads(x[seed], g[seed])
+        flat = native.dense_grads(x[seed].reshape(-1, 20), g[seed].reshape(-1, 32))
+        for a, b, c in zip(batched, separate, flat, strict=True):
+            np.testing.assert_array_equal(a[seed], b)
+            np.testing.assert_array_equal(b, c)
+
+
+def test_dense_grads_are_deterministic():
+    rng = np.random.default_rng(22)
+    x = jnp.asarray(rng.normal(size=(9000, 64)).astype(np.float32))
+    g = jnp.asarray(rng.normal(size=(9000, 48)).astype(np.float32))
+    fn = jax.jit(native.dense_grads)
+    for a, b in zip(fn(x, g), fn(x, g), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
+def test_dense_grads_refuse_shapes_they_cannot_compute():
+    x, g = jnp.zeros((10, 4)), jnp.zeros((10, 24))
+    with pytest.raises(ValueError, match="multiple of 16"):
+        native.dense_grads(x, g)
+    with pytest.raises(ValueError, match="same leading dims"):
+        native.dense_grads(x, jnp.zeros((9, 32)))
+    assert native.supports_dense_grads(256) and not native.supports_dense_grads(7)
+
+
+def test_hidden_affine_has_the_gradients_of_a_dense_layer():
+    """Value and all three gradients equal those of x @ kernel + bias differentiated by JAX, with
+    leading batch dims and under vmap."""
+    rng = np.random.default_rng(23)
+    x = jnp.asarray(rng.normal(size=(2, 5, 600, 24)).astype(np.float32))
+    kernel = jnp.asarray(rng.normal(size=(2, 24, 32)).astype(np.float32))
+    bias = jnp.asarray(rng.normal(size=(2, 32)).astype(np.float32))
+    weights = jnp.asarray(rng.normal(size=(5, 600, 32)).astype(np.float32))
+
+    def loss(affine, x, kernel, bias):
+        return jnp.sum(jnp.tanh(affine(x, kernel, bias)) * weights)
+
+    plain = lambda x, k, b: jnp.dot(x, k) + b
+    want = jax.vmap(jax.value_and_grad(lambda *a: loss(plain, *a), argnums=(0, 1, 2)))(x, kernel, bias)
+    got = jax.vmap(jax.value_and_grad(lambda *a: loss(nw.hidden_affine, *a), argnums=(0, 1, 2)))(x, kernel, bias)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-3)
+
+
+def test_native_towers_initialise_the_same_parameters_as_xla_towers():
+    """The MLP layers of a native tower (parameters without flax's Dense) keep Dense's names,
+    shapes, initialisers and keys."""
+    base = nw.make_networks(PPOConfig()).critic
+    dummy = jnp.zeros((1, OBSERVATION_SIZE))
+    trees = [dataclasses.replace(base, kernel=k).init(jax.random.PRNGKey(4), dummy) for k in ("xla", "native")]
+    assert jax.tree.structure(trees[0]) == jax.tree.structure(trees[1])
+    for a, b in zip(jax.tree.leaves(trees[0]), jax.tree.leaves(trees[1]), strict=True):
+        np.testing.assert_array_equal(a, b)

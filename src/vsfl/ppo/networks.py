@@ -144,6 +144,27 @@ def _narrow_affine_bwd(residuals, g):
 narrow_affine.defvjp(_narrow_affine_fwd, _narrow_affine_bwd)
 
 
+@jax.custom_vjp
+def hidden_affine(x: jnp.ndarray, kernel: jnp.ndarray, bias: jnp.ndarray) -> jnp.ndarray:
+    """x [..., in] @ kernel [in, out] + bias [out] with its weight gradients from the native kernel
+    (`native.dense_grads`, out a multiple of 16): the same function and gradients as flax's Dense,
+    ~1.5x faster to differentiate over a minibatch on the CPU (benchmarks/RESULTS.md)."""
+    return jnp.dot(x, kernel) + bias
+
+
+def _hidden_affine_fwd(x, kernel, bias):
+    return hidden_affine(x, kernel, bias), (x, kernel)
+
+
+def _hidden_affine_bwd(residuals, g):
+    x, kernel = residuals
+    d_kernel, d_bias = native.dense_grads(x, g)
+    return jnp.dot(g, kernel.T), d_kernel, d_bias
+
+
+hidden_affine.defvjp(_hidden_affine_fwd, _hidden_affine_bwd)
+
+
 def split_observation(obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     """obs [..., 122] -> (objects [..., 12, 9], action positions [..., 7, 2])."""
     if obs.shape[-1] != OBSERVATION_SIZE:
@@ -219,7 +240,8 @@ class Tower(nn.Module):
         action_1 = _DenseParameters(2, self.action_hidden, hidden_gain, name="action_1")()
         action_2 = _DenseParameters(self.action_hidden, self.action_embed, hidden_gain, name="action_2")()
         widths = (self.object_hidden, self.object_embed, self.action_hidden, self.action_embed)
-        if resolve_kernel(self.kernel, widths) == "native":
+        kernel = resolve_kernel(self.kernel, widths)
+        if kernel == "native":
             x = native.encode((*object_1, *object_2, *action_1, *action_2), obs, relu=self.activation == "relu")
         else:
             objects, actions = split_observation(obs)
@@ -231,7 +253,11 @@ class Tower(nn.Module):
             x = jnp.concatenate([pooled_sum, pooled_max, a], axis=-1)
 
         for i, width in enumerate(self.mlp_hidden):
-            x = act(_dense(width, hidden_gain, f"mlp_{i}")(x))
+            if kernel == "native" and native.supports_dense_grads(width):
+                layer = _DenseParameters(x.shape[-1], width, hidden_gain, name=f"mlp_{i}")()
+                x = act(hidden_affine(x, *layer))
+            else:
+                x = act(_dense(width, hidden_gain, f"mlp_{i}")(x))
         head = _DenseParameters(x.shape[-1], self.outputs, self.head_gain, name="head")()
         return narrow_affine(x, *head)
 

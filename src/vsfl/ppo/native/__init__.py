@@ -12,6 +12,10 @@ encoder 2 -> 8 -> 16 over the 7 action rows, in slot order) two ways:
   run on XLA's intra-op thread pool. The update's gradient step is ~1.3x faster with it on the
   2-core machine.
 
+For training, `dense_grads` computes a dense layer's weight gradients (x^T g and the column sums
+of g) in one call, ~1.5x faster than XLA:CPU's x^T g over a minibatch of 4,096 samples
+(`vsfl.ppo.networks.hidden_affine` uses it for the MLP layers).
+
 For acting, `tower_forward` computes a whole tower (encoders, MLP, head) in one call, forward
 only; ~1.8x faster than XLA at the rollout's batch of 64 (benchmarks/RESULTS.md).
 
@@ -39,7 +43,7 @@ from vsfl.native_build import NativeBuildError
 
 SOURCE = Path(__file__).with_name("towers.cc")
 TARGETS = {"vsfl_encode": "VsflEncode", "vsfl_encode_bwd": "VsflEncodeBwd",
-           "vsfl_tower_forward": "VsflTowerForward"}
+           "vsfl_tower_forward": "VsflTowerForward", "vsfl_dense_grads": "VsflDenseGrads"}
 COMPILE_FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno")
 WIDTHS = (32, 16, 8, 16)
 """(object_hidden, object_embed, action_hidden, action_embed) compiled into the kernel."""
@@ -148,3 +152,27 @@ def tower_forward(encoder_weights: tuple, mlp_weights: tuple, obs: jnp.ndarray, 
     call = jax.ffi.ffi_call("vsfl_tower_forward", jax.ShapeDtypeStruct((flat.shape[0], outputs), jnp.float32),
                             vmap_method="broadcast_all")
     return call(flat, *weights, relu=np.int64(relu)).reshape(lead + (outputs,))
+
+
+def supports_dense_grads(fan_out: int) -> bool:
+    """Whether `dense_grads` computes the gradients of a layer with this many outputs (a positive
+    multiple of 16)."""
+    return fan_out > 0 and fan_out % 16 == 0
+
+
+def dense_grads(x: jnp.ndarray, g: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """The weight gradients of a dense layer y = x @ kernel + bias: (x^T g [in, out], the sum of g
+    over samples [out]) for inputs x [..., in] and output gradients g [..., out] (the same leading
+    dims; out a multiple of 16). Deterministic; composes with jit and vmap (one pair per group)."""
+    if x.shape[:-1] != g.shape[:-1]:
+        raise ValueError(f"x and g must have the same leading dims, got {x.shape} and {g.shape}")
+    if not supports_dense_grads(g.shape[-1]):
+        raise ValueError(f"dense_grads needs a multiple of 16 outputs, got {g.shape[-1]}")
+    require()
+    rows_x = x.reshape((-1, x.shape[-1])).astype(jnp.float32)
+    rows_g = g.reshape((-1, g.shape[-1])).astype(jnp.float32)
+    fan_in, fan_out = x.shape[-1], g.shape[-1]
+    call = jax.ffi.ffi_call("vsfl_dense_grads", (jax.ShapeDtypeStruct((fan_in, fan_out), jnp.float32),
+                                                 jax.ShapeDtypeStruct((fan_out,), jnp.float32)),
+                            vmap_method="broadcast_all")
+    return call(rows_x, rows_g)

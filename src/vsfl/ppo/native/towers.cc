@@ -1,6 +1,6 @@
 // A vsfl.ppo.networks.Tower as XLA FFI custom calls for the CPU (built and loaded by
 // vsfl/ppo/native/__init__.py; see docs/ppo.md): the two shared encoders forward and backward
-// (training), and the whole tower forward (acting).
+// (training), the whole tower forward (acting), and dense-layer weight gradients (training).
 //
 // A tower reads an observation of 122 floats as 12 object rows of 9 features and 7 action rows
 // of 2 click coordinates. The object encoder 9 -> 32 -> 16 is applied to every row that is not
@@ -23,6 +23,8 @@
 //                     mlp_1 kernel [G.., h0, h1], bias, head kernel [G.., h1, outputs], bias)
 //                     -> outputs [G.., B, outputs]: the activation after each hidden layer, a
 //                     linear head; h0, h1 multiples of 16, outputs <= 16
+//   vsfl_dense_grads (x [G.., B, K], g [G.., B, N]) -> (x^T g [G.., K, N], sum of g over the B
+//                     samples [G.., N]): a dense layer's weight gradients; N a multiple of 16
 // The observation gets no gradient (it is data). Ties in the max pool share the gradient
 // equally among the tied rows, as jnp.max does.
 //
@@ -84,6 +86,12 @@ inline void Store(float* p, const V& v) {
 template <typename V>
 inline V Splat(float a) {
   return V{} + a;
+}
+// One float in every lane, as one broadcast instruction (Splat's V{} + a also adds +0.0, which
+// costs an instruction and a register in an inner loop).
+inline v16 Broadcast(float a) {
+  const v16 v = {a};
+  return __builtin_shuffle(v, v16i{});
 }
 
 // tanh(x) = x P(x^2) / Q(x^2) on |x| <= 9 (beyond, tanh rounds to +-1 in float32), with P of
@@ -808,6 +816,145 @@ ffi::Error TowerForward(ffi::ThreadPool pool, int64_t relu, ffi::Buffer<ffi::F32
   return ffi::Error::Success();
 }
 
+// ---------------------------------------------------------------------------------------------
+// Dense-layer weight gradients: d kernel = x^T g and d bias = sum over samples of g, for x
+// [B, K] and g [B, N] (N a multiple of 16). XLA:CPU computes x^T g, a product whose contraction
+// runs over the 4,096 samples of a minibatch, ~1.4x slower than the forward product of the same
+// size; here each work item accumulates register tiles of 6 kernel rows x 64 columns over the
+// samples of its chunk, kBlockRows samples at a time so that the block of x and g it reads stays
+// in L2. Chunks of one group are summed in a fixed order (deterministic). Measured alone at
+// 4,096 x 256 by 4,096 x 256 on the 2-core machine: 2.1 ms against XLA's 3.4-3.6 ms.
+
+constexpr int kTileRows = 6;       // kernel rows of a register tile
+constexpr int kBlockRows = 128;    // samples per cache block
+constexpr int64_t kGradChunk = 2048;  // samples per work item (the last takes the remainder)
+
+// C[0..R, 0..16 CV) (+)= x[0..rows, 0..R)^T g[0..rows, 0..16 CV); x, g with leading dims ldx, ldg.
+template <int R, int CV>
+void GradTile(const float* x, int64_t ldx, const float* g, int64_t ldg, float* c, int64_t ldc, int64_t rows,
+              bool accumulate) {
+  v16 acc[R][CV];
+  for (int i = 0; i < R; ++i)
+    for (int v = 0; v < CV; ++v) acc[i][v] = accumulate ? Load<v16>(c + i * ldc + 16 * v) : v16{};
+  for (int64_t m = 0; m < rows; ++m) {
+    const float* gm = g + m * ldg;
+    v16 b[CV];
+    for (int v = 0; v < CV; ++v) b[v] = Load<v16>(gm + 16 * v);
+    const float* xm = x + m * ldx;
+    for (int i = 0; i < R; ++i) {
+      const v16 a = Broadcast(xm[i]);
+      for (int v = 0; v < CV; ++v) acc[i][v] += a * b[v];
+    }
+  }
+  for (int i = 0; i < R; ++i)
+    for (int v = 0; v < CV; ++v) Store(c + i * ldc + 16 * v, acc[i][v]);
+}
+
+using GradTileFn = void (*)(const float*, int64_t, const float*, int64_t, float*, int64_t, int64_t, bool);
+
+template <int R>
+GradTileFn GradTileFor(int cv) {
+  switch (cv) {
+    case 1: return GradTile<R, 1>;
+    case 2: return GradTile<R, 2>;
+    case 3: return GradTile<R, 3>;
+    default: return GradTile<R, 4>;
+  }
+}
+
+GradTileFn GradTileFor(int rows, int cv) {
+  switch (rows) {
+    case 1: return GradTileFor<1>(cv);
+    case 2: return GradTileFor<2>(cv);
+    case 3: return GradTileFor<3>(cv);
+    case 4: return GradTileFor<4>(cv);
+    case 5: return GradTileFor<5>(cv);
+    default: return GradTileFor<6>(cv);
+  }
+}
+
+// dk [K, N] = x^T g and db [N] = column sums of g over `rows` samples (overwritten).
+void DenseGradsChunk(const float* x, const float* g, int64_t rows, int64_t k, int64_t n, float* dk, float* db) {
+  for (int64_t j = 0; j < n; j += 16) Store(db + j, v16{});
+  for (int64_t m0 = 0; m0 < rows; m0 += kBlockRows) {
+    const int64_t block = std::min<int64_t>(kBlockRows, rows - m0);
+    const float* xb = x + m0 * k;
+    const float* gb = g + m0 * n;
+    for (int64_t i0 = 0; i0 < k; i0 += kTileRows) {
+      const int r = static_cast<int>(std::min<int64_t>(kTileRows, k - i0));
+      for (int64_t j0 = 0; j0 < n; j0 += 64) {
+        const int cv = static_cast<int>(std::min<int64_t>(64, n - j0) / 16);
+        GradTileFor(r, cv)(xb + i0, k, gb + j0, n, dk + i0 * n + j0, n, block, m0 > 0);
+      }
+    }
+    for (int64_t j = 0; j < n; j += 16) {
+      v16 sum = Load<v16>(db + j);
+      for (int64_t m = 0; m < block; ++m) sum += Load<v16>(gb + m * n + j);
+      Store(db + j, sum);
+    }
+  }
+}
+
+ffi::Error DenseGrads(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> g,
+                      ffi::ResultBuffer<ffi::F32> dk_out, ffi::ResultBuffer<ffi::F32> db_out) {
+  const auto x_dims = x.dimensions(), g_dims = g.dimensions(), dk_dims = dk_out->dimensions();
+  if (x_dims.size() < 2 || g_dims.size() != x_dims.size() || dk_dims.size() != x_dims.size())
+    return ffi::Error::InvalidArgument("vsfl_dense_grads: x and g must be (groups..., samples, features)");
+  const int64_t k = x_dims.back(), n = g_dims.back();
+  if (n % 16 != 0 || k <= 0)
+    return ffi::Error::InvalidArgument("vsfl_dense_grads: g's features must be a positive multiple of 16");
+  const int64_t groups = LeadingProduct(dk_dims, 2);
+  if (groups <= 0 || x.element_count() % (groups * k) != 0 || g.element_count() != x.element_count() / k * n)
+    return ffi::Error::InvalidArgument("vsfl_dense_grads: x and g must hold the same samples");
+  const int64_t samples = x.element_count() / (groups * k);
+  // The chunks depend on the sample count only, so the sums do not depend on the thread count.
+  const int64_t chunks = std::max<int64_t>(1, samples / kGradChunk);
+  const int64_t per_chunk = (samples + chunks - 1) / chunks;
+  // Chunk 0 of each group writes the outputs; the others write scratch, added below in order.
+  // Reused between calls (each partial is overwritten in full); one per calling thread, as XLA
+  // may run this call for two layers at once.
+  thread_local std::vector<float> scratch;
+  const size_t scratch_size = static_cast<size_t>(groups * (chunks - 1) * (k * n + n));
+  if (scratch.size() < scratch_size) scratch.resize(scratch_size);
+  float* const scratch_data = scratch.data();  // the pool threads must not name `scratch` (theirs)
+  float* dk = dk_out->typed_data();
+  float* db = db_out->typed_data();
+  auto partial = [&](int64_t grp, int64_t c, float** pk, float** pb) {
+    if (c == 0) {
+      *pk = dk + grp * k * n;
+      *pb = db + grp * n;
+    } else {
+      float* base = scratch_data + (grp * (chunks - 1) + (c - 1)) * (k * n + n);
+      *pk = base;
+      *pb = base + k * n;
+    }
+  };
+  ParallelFor(pool, groups * chunks, [&](int64_t item) {
+    const int64_t grp = item / chunks, c = item % chunks;
+    const int64_t s0 = c * per_chunk, s1 = std::min(samples, s0 + per_chunk);
+    float *pk, *pb;
+    partial(grp, c, &pk, &pb);
+    const float* xg = x.typed_data() + (grp * samples + s0) * k;
+    const float* gg = g.typed_data() + (grp * samples + s0) * n;
+    if (s1 > s0) {
+      DenseGradsChunk(xg, gg, s1 - s0, k, n, pk, pb);
+    } else {
+      std::fill(pk, pk + k * n, 0.0f);
+      std::fill(pb, pb + n, 0.0f);
+    }
+  });
+  for (int64_t grp = 0; grp < groups; ++grp) {
+    for (int64_t c = 1; c < chunks; ++c) {
+      float *pk, *pb, *ok, *ob;
+      partial(grp, c, &pk, &pb);
+      partial(grp, 0, &ok, &ob);
+      for (int64_t i = 0; i < k * n; i += 16) Store(ok + i, Load<v16>(ok + i) + Load<v16>(pk + i));
+      for (int64_t j = 0; j < n; j += 16) Store(ob + j, Load<v16>(ob + j) + Load<v16>(pb + j));
+    }
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 #define VSFL_WEIGHT_ARGS                  \
@@ -857,3 +1004,11 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VsflTowerForward, TowerForward,
                                   .Arg<ffi::Buffer<ffi::F32>>()    // head kernel
                                   .Arg<ffi::Buffer<ffi::F32>>()    // head bias
                                   .Ret<ffi::Buffer<ffi::F32>>());  // outputs
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(VsflDenseGrads, DenseGrads,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // x
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // g
+                                  .Ret<ffi::Buffer<ffi::F32>>()    // d kernel
+                                  .Ret<ffi::Buffer<ffi::F32>>());  // d bias
