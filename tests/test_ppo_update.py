@@ -65,3 +65,24 @@ def test_shuffled_indices_are_a_permutation_and_depend_on_the_key():
     perms = np.asarray(jax.vmap(lambda k: shuffled_indices(k, 10))(keys))
     first_half = (perms[:, :5] == 0).any(axis=1).mean()
     assert 0.4 < first_half < 0.6
+
+
+def test_shuffled_indices_place_every_index_anywhere_equally_often():
+    """Over 16,000 keys, indices 0 and 15 of range(16) land in each of the 16 positions ~1,000
+    times (within 5 standard deviations), and i + 1 follows i as often as chance allows."""
+    from vsfl.ppo.update import shuffled_indices
+
+    perms = np.asarray(jax.vmap(lambda k: shuffled_indices(k, 16))(jax.random.split(jax.random.PRNGKey(3), 16000)))
+    for index in (0, 15):
+        counts = np.bincount(np.argmax(perms == index, axis=1), minlength=16)
+        assert np.all(np.abs(counts - 1000) < 5 * np.sqrt(1000 * 15 / 16)), counts
+    long = np.asarray(jax.vmap(lambda k: shuffled_indices(k, 1000))(jax.random.split(jax.random.PRNGKey(4), 200)))
+    assert np.mean(long[:, 1:] == long[:, :-1] + 1) < 3 / 1000
+
+
+def test_the_shuffle_hash_is_a_bijection():
+    from vsfl.ppo.update import _fmix32, _unfmix32
+
+    x = jnp.asarray(np.random.default_rng(5).integers(0, 2**32, 100_000, dtype=np.uint64).astype(np.uint32))
+    np.testing.assert_array_equal(_unfmix32(_fmix32(x)), x)
+    np.testing.assert_array_equal(_fmix32(_unfmix32(x)), x)

@@ -34,10 +34,37 @@ class Batch:
     values: jnp.ndarray
 
 
+_FMIX_MULTIPLIERS = (0x85EBCA6B, 0xC2B2AE35)
+_FMIX_INVERSES = (0xA5CB9243, 0x7ED1B41D)  # their inverses modulo 2**32
+
+
+def _fmix32(h: jnp.ndarray) -> jnp.ndarray:
+    """MurmurHash3's 32-bit finaliser: a bijection of uint32 with full avalanche."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(_FMIX_MULTIPLIERS[0])
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(_FMIX_MULTIPLIERS[1])
+    return h ^ (h >> 16)
+
+
+def _unfmix32(h: jnp.ndarray) -> jnp.ndarray:
+    """The inverse of `_fmix32`."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(_FMIX_INVERSES[1])
+    h = h ^ (h >> 13) ^ (h >> 26)
+    h = h * jnp.uint32(_FMIX_INVERSES[0])
+    return h ^ (h >> 16)
+
+
 def shuffled_indices(key: jax.Array, n: int) -> jnp.ndarray:
-    """A uniformly random permutation of range(n): the stable argsort of n random 32-bit keys
-    (one sort; `jax.random.permutation` sorts several rounds and took ~4% of the update here)."""
-    return jnp.argsort(jax.random.bits(key, (n,), jnp.uint32), stable=True).astype(jnp.int32)
+    """A random permutation of range(n) (n < 2**31): the indices in the order of a keyed bijective
+    hash of them (two MurmurHash3 finaliser rounds around two random 32-bit keys). The hashes are
+    distinct, so one plain sort of them, inverted back to indices, is a permutation; XLA:CPU sorts
+    one uint32 array ~3x faster than it argsorts random keys (1.0 vs 3.2 ms at n = 16,384, which
+    the update does once per epoch)."""
+    k = jax.random.bits(key, (2,), jnp.uint32)
+    hashed = _fmix32(_fmix32(jnp.arange(n, dtype=jnp.uint32) ^ k[0]) ^ k[1])
+    return (_unfmix32(_unfmix32(jnp.sort(hashed)) ^ k[1]) ^ k[0]).astype(jnp.int32)
 
 
 def make_update(config: PPOConfig, networks: Networks):
