@@ -315,3 +315,44 @@ def test_native_towers_initialise_the_same_parameters_as_xla_towers():
     assert jax.tree.structure(trees[0]) == jax.tree.structure(trees[1])
     for a, b in zip(jax.tree.leaves(trees[0]), jax.tree.leaves(trees[1]), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+# ---- the fused backward of tanh(x @ kernel + bias) (vsfl_tanh_dense_bwd) ----
+
+@pytest.mark.parametrize("samples,fan_in,fan_out", [(5000, 256, 256), (4096, 144, 256), (7, 16, 32)])
+def test_tanh_affine_has_the_gradients_of_tanh_after_a_dense_layer(samples, fan_in, fan_out):
+    """Row tails (7 samples, blocks of 128), column tails (144 = 2 x 64 + 16) and two sample
+    chunks of unequal length (5000): all three gradients equal JAX's of jnp.tanh(x @ k + b)."""
+    rng = np.random.default_rng(samples + fan_in)
+    x = jnp.asarray(rng.normal(size=(samples, fan_in)).astype(np.float32))
+    kernel = jnp.asarray(rng.normal(size=(fan_in, fan_out)).astype(np.float32) * 0.1)
+    bias = jnp.asarray(rng.normal(size=(fan_out,)).astype(np.float32) * 0.1)
+    weights = jnp.asarray(rng.normal(size=(samples, fan_out)).astype(np.float32))
+    plain = jax.jit(jax.value_and_grad(lambda *a: jnp.sum(jnp.tanh(a[0] @ a[1] + a[2]) * weights), argnums=(0, 1, 2)))
+    fused = jax.jit(jax.value_and_grad(lambda *a: jnp.sum(nw.tanh_affine(*a) * weights), argnums=(0, 1, 2)))
+    for got, want in zip(jax.tree.leaves(fused(x, kernel, bias)), jax.tree.leaves(plain(x, kernel, bias)), strict=True):
+        assert float(jnp.max(jnp.abs(got - want))) <= 1e-5 * float(jnp.max(jnp.abs(want))) + 1e-6
+
+
+def test_tanh_dense_bwd_under_vmap_with_leading_dims_is_deterministic():
+    rng = np.random.default_rng(31)
+    x = jnp.asarray(rng.normal(size=(2, 3, 900, 32)).astype(np.float32))
+    kernel = jnp.asarray(rng.normal(size=(2, 32, 48)).astype(np.float32) * 0.2)
+    y = jnp.tanh(jnp.einsum("sabk,skn->sabn", x, kernel))
+    g = jnp.asarray(rng.normal(size=(2, 3, 900, 48)).astype(np.float32))
+    batched = jax.jit(jax.vmap(native.tanh_dense_bwd))(x, y, g, kernel)
+    again = jax.jit(jax.vmap(native.tanh_dense_bwd))(x, y, g, kernel)
+    for seed in range(2):
+        separate = native.tanh_dense_bwd(x[seed], y[seed], g[seed], kernel[seed])
+        assert separate[0].shape == (3, 900, 32)
+        for a, b, c in zip(batched, separate, again, strict=True):
+            np.testing.assert_array_equal(a[seed], b)
+            np.testing.assert_array_equal(a, c)
+
+
+def test_tanh_dense_bwd_refuses_shapes_it_cannot_compute():
+    with pytest.raises(ValueError, match="multiples of 16"):
+        native.tanh_dense_bwd(jnp.zeros((4, 9)), jnp.zeros((4, 16)), jnp.zeros((4, 16)), jnp.zeros((9, 16)))
+    with pytest.raises(ValueError, match="same samples"):
+        native.tanh_dense_bwd(jnp.zeros((4, 16)), jnp.zeros((5, 16)), jnp.zeros((5, 16)), jnp.zeros((16, 16)))
+    assert native.supports_tanh_dense_bwd(144, 256) and not native.supports_tanh_dense_bwd(9, 32)

@@ -165,6 +165,27 @@ def _hidden_affine_bwd(residuals, g):
 hidden_affine.defvjp(_hidden_affine_fwd, _hidden_affine_bwd)
 
 
+@jax.custom_vjp
+def tanh_affine(x: jnp.ndarray, kernel: jnp.ndarray, bias: jnp.ndarray) -> jnp.ndarray:
+    """tanh(x @ kernel + bias) whose backward is one native call (`native.tanh_dense_bwd`: the
+    pre-activation gradient formed in cache, then the weight and input gradients from it). The
+    same function and gradients as tanh after flax's Dense; widths multiples of 16."""
+    return jnp.tanh(jnp.dot(x, kernel) + bias)
+
+
+def _tanh_affine_fwd(x, kernel, bias):
+    y = tanh_affine(x, kernel, bias)
+    return y, (x, y, kernel)
+
+
+def _tanh_affine_bwd(residuals, g):
+    x, y, kernel = residuals
+    return native.tanh_dense_bwd(x, y, g, kernel)
+
+
+tanh_affine.defvjp(_tanh_affine_fwd, _tanh_affine_bwd)
+
+
 def split_observation(obs: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarray]:
     """obs [..., 122] -> (objects [..., 12, 9], action positions [..., 7, 2])."""
     if obs.shape[-1] != OBSERVATION_SIZE:
@@ -253,7 +274,10 @@ class Tower(nn.Module):
             x = jnp.concatenate([pooled_sum, pooled_max, a], axis=-1)
 
         for i, width in enumerate(self.mlp_hidden):
-            if kernel == "native" and native.supports_dense_grads(width):
+            if kernel == "native" and self.activation == "tanh" and native.supports_tanh_dense_bwd(x.shape[-1], width):
+                layer = _DenseParameters(x.shape[-1], width, hidden_gain, name=f"mlp_{i}")()
+                x = tanh_affine(x, *layer)
+            elif kernel == "native" and native.supports_dense_grads(width):
                 layer = _DenseParameters(x.shape[-1], width, hidden_gain, name=f"mlp_{i}")()
                 x = act(hidden_affine(x, *layer))
             else:

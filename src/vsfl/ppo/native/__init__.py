@@ -14,7 +14,11 @@ encoder 2 -> 8 -> 16 over the 7 action rows, in slot order) two ways:
 
 For training, `dense_grads` computes a dense layer's weight gradients (x^T g and the column sums
 of g) in one call, ~1.5x faster than XLA:CPU's x^T g over a minibatch of 4,096 samples
-(`vsfl.ppo.networks.hidden_affine` uses it for the MLP layers).
+(`vsfl.ppo.networks.hidden_affine` uses it for MLP layers without tanh), and `tanh_dense_bwd` the
+whole backward of a tanh layer (`networks.tanh_affine`, the default MLP layers): the
+pre-activation gradient g (1 - y^2) is formed per block of samples in cache and feeds the weight
+gradients and the input gradient (g (1 - y^2)) @ kernel^T, ~2-5% faster per update than XLA's
+input-gradient product and tanh-derivative pass with `dense_grads`.
 
 For acting, `tower_forward` computes a whole tower (encoders, MLP, head) in one call, forward
 only; ~1.8x faster than XLA at the rollout's batch of 64 (benchmarks/RESULTS.md).
@@ -43,7 +47,8 @@ from vsfl.native_build import NativeBuildError
 
 SOURCE = Path(__file__).with_name("towers.cc")
 TARGETS = {"vsfl_encode": "VsflEncode", "vsfl_encode_bwd": "VsflEncodeBwd",
-           "vsfl_tower_forward": "VsflTowerForward", "vsfl_dense_grads": "VsflDenseGrads"}
+           "vsfl_tower_forward": "VsflTowerForward", "vsfl_dense_grads": "VsflDenseGrads",
+           "vsfl_tanh_dense_bwd": "VsflTanhDenseBwd"}
 COMPILE_FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno")
 WIDTHS = (32, 16, 8, 16)
 """(object_hidden, object_embed, action_hidden, action_embed) compiled into the kernel."""
@@ -176,3 +181,28 @@ def dense_grads(x: jnp.ndarray, g: jnp.ndarray) -> tuple[jnp.ndarray, jnp.ndarra
                                                  jax.ShapeDtypeStruct((fan_out,), jnp.float32)),
                             vmap_method="broadcast_all")
     return call(rows_x, rows_g)
+
+
+def supports_tanh_dense_bwd(fan_in: int, fan_out: int) -> bool:
+    """Whether `tanh_dense_bwd` handles a layer of these widths (positive multiples of 16)."""
+    return fan_in > 0 and fan_out > 0 and fan_in % 16 == 0 and fan_out % 16 == 0
+
+
+def tanh_dense_bwd(x: jnp.ndarray, y: jnp.ndarray, g: jnp.ndarray, kernel: jnp.ndarray):
+    """The backward of y = tanh(x @ kernel + bias): (dx [..., in], d kernel [in, out], d bias [out])
+    for inputs x [..., in], outputs y [..., out] and their gradients g [..., out], in one call that
+    forms g (1 - y^2) in cache. Deterministic; composes with jit and vmap."""
+    if x.shape[:-1] != y.shape[:-1] or y.shape != g.shape:
+        raise ValueError(f"x, y and g must hold the same samples, got {x.shape}, {y.shape}, {g.shape}")
+    if not supports_tanh_dense_bwd(x.shape[-1], y.shape[-1]):
+        raise ValueError(f"tanh_dense_bwd needs widths that are multiples of 16, got {x.shape[-1]} -> {y.shape[-1]}")
+    require()
+    lead = x.shape[:-1]
+    fan_in, fan_out = x.shape[-1], y.shape[-1]
+    rows = lambda a: a.reshape((-1, a.shape[-1])).astype(jnp.float32)
+    call = jax.ffi.ffi_call("vsfl_tanh_dense_bwd", (jax.ShapeDtypeStruct((int(np.prod(lead, dtype=np.int64)), fan_in), jnp.float32),
+                                                    jax.ShapeDtypeStruct((fan_in, fan_out), jnp.float32),
+                                                    jax.ShapeDtypeStruct((fan_out,), jnp.float32)),
+                            vmap_method="broadcast_all")
+    dx, d_kernel, d_bias = call(rows(x), rows(y), rows(g), jnp.asarray(kernel, jnp.float32).T)
+    return dx.reshape(x.shape), d_kernel, d_bias

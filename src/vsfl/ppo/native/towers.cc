@@ -25,6 +25,9 @@
 //                     linear head; h0, h1 multiples of 16, outputs <= 16
 //   vsfl_dense_grads (x [G.., B, K], g [G.., B, N]) -> (x^T g [G.., K, N], sum of g over the B
 //                     samples [G.., N]): a dense layer's weight gradients; N a multiple of 16
+//   vsfl_tanh_dense_bwd (x [G.., B, K], y [G.., B, N], g [G.., B, N], kernel^T [G.., N, K])
+//                     -> (dx [G.., B, K], d kernel [G.., K, N], d bias [G.., N]): the backward of
+//                     y = tanh(x @ kernel + bias) given g = d loss / d y; K, N multiples of 16
 // The observation gets no gradient (it is data). Ties in the max pool share the gradient
 // equally among the tied rows, as jnp.max does.
 //
@@ -955,6 +958,153 @@ ffi::Error DenseGrads(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer
   return ffi::Error::Success();
 }
 
+// The backward of y = tanh(x @ kernel + bias) in one pass over blocks of samples: the
+// pre-activation gradient gp = g (1 - y^2) of a block is formed in cache, then feeds the weight
+// gradients (as DenseGrads) and the input gradient dx = gp @ kernel^T, so neither gp nor a
+// second read of g goes through memory.
+
+// c[0..R, 0..16 CV) = a[0..R, 0..n) @ b[0..n, 0..16 CV); a, b, c with leading dims lda, ldb, ldc.
+template <int R, int CV>
+void ProductTile(const float* a, int64_t lda, const float* b, int64_t ldb, float* c, int64_t ldc, int64_t n) {
+  v16 acc[R][CV];
+  for (int i = 0; i < R; ++i)
+    for (int v = 0; v < CV; ++v) acc[i][v] = v16{};
+  for (int64_t k = 0; k < n; ++k) {
+    v16 bk[CV];
+    for (int v = 0; v < CV; ++v) bk[v] = Load<v16>(b + k * ldb + 16 * v);
+    for (int i = 0; i < R; ++i) {
+      const v16 ai = Broadcast(a[i * lda + k]);
+      for (int v = 0; v < CV; ++v) acc[i][v] += ai * bk[v];
+    }
+  }
+  for (int i = 0; i < R; ++i)
+    for (int v = 0; v < CV; ++v) Store(c + i * ldc + 16 * v, acc[i][v]);
+}
+
+using ProductTileFn = void (*)(const float*, int64_t, const float*, int64_t, float*, int64_t, int64_t);
+
+template <int R>
+ProductTileFn ProductTileFor(int cv) {
+  switch (cv) {
+    case 1: return ProductTile<R, 1>;
+    case 2: return ProductTile<R, 2>;
+    case 3: return ProductTile<R, 3>;
+    default: return ProductTile<R, 4>;
+  }
+}
+
+ProductTileFn ProductTileFor(int rows, int cv) {
+  switch (rows) {
+    case 1: return ProductTileFor<1>(cv);
+    case 2: return ProductTileFor<2>(cv);
+    case 3: return ProductTileFor<3>(cv);
+    case 4: return ProductTileFor<4>(cv);
+    case 5: return ProductTileFor<5>(cv);
+    default: return ProductTileFor<6>(cv);
+  }
+}
+
+// One chunk of `rows` samples: dx rows (overwritten), dk and db (overwritten) from x [rows, k],
+// y and g [rows, n], wt [n, k].
+void TanhDenseBwdChunk(const float* x, const float* y, const float* g, const float* wt, int64_t rows, int64_t k,
+                       int64_t n, float* dx, float* dk, float* db) {
+  thread_local std::vector<float> gp_buffer;
+  if (gp_buffer.size() < static_cast<size_t>(kBlockRows * n)) gp_buffer.resize(kBlockRows * n);
+  float* gp = gp_buffer.data();
+  const v16 one = Splat<v16>(1.0f);
+  for (int64_t j = 0; j < n; j += 16) Store(db + j, v16{});
+  for (int64_t m0 = 0; m0 < rows; m0 += kBlockRows) {
+    const int64_t block = std::min<int64_t>(kBlockRows, rows - m0);
+    for (int64_t m = 0; m < block; ++m) {
+      const float* ym = y + (m0 + m) * n;
+      const float* gm = g + (m0 + m) * n;
+      for (int64_t j = 0; j < n; j += 16) {
+        const v16 yv = Load<v16>(ym + j);
+        Store(gp + m * n + j, Load<v16>(gm + j) * (one - yv * yv));
+      }
+    }
+    const float* xb = x + m0 * k;
+    for (int64_t i0 = 0; i0 < k; i0 += kTileRows) {
+      const int r = static_cast<int>(std::min<int64_t>(kTileRows, k - i0));
+      for (int64_t j0 = 0; j0 < n; j0 += 64) {
+        const int cv = static_cast<int>(std::min<int64_t>(64, n - j0) / 16);
+        GradTileFor(r, cv)(xb + i0, k, gp + j0, n, dk + i0 * n + j0, n, block, m0 > 0);
+      }
+    }
+    for (int64_t j = 0; j < n; j += 16) {
+      v16 sum = Load<v16>(db + j);
+      for (int64_t m = 0; m < block; ++m) sum += Load<v16>(gp + m * n + j);
+      Store(db + j, sum);
+    }
+    float* dxb = dx + m0 * k;
+    for (int64_t i0 = 0; i0 < block; i0 += kTileRows) {
+      const int r = static_cast<int>(std::min<int64_t>(kTileRows, block - i0));
+      for (int64_t j0 = 0; j0 < k; j0 += 64) {
+        const int cv = static_cast<int>(std::min<int64_t>(64, k - j0) / 16);
+        ProductTileFor(r, cv)(gp + i0 * n, n, wt + j0, k, dxb + i0 * k + j0, k, n);
+      }
+    }
+  }
+}
+
+ffi::Error TanhDenseBwd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> y,
+                        ffi::Buffer<ffi::F32> g, ffi::Buffer<ffi::F32> wt, ffi::ResultBuffer<ffi::F32> dx_out,
+                        ffi::ResultBuffer<ffi::F32> dk_out, ffi::ResultBuffer<ffi::F32> db_out) {
+  const auto x_dims = x.dimensions(), y_dims = y.dimensions(), dk_dims = dk_out->dimensions();
+  if (x_dims.size() < 2 || y_dims.size() != x_dims.size() || dk_dims.size() != x_dims.size())
+    return ffi::Error::InvalidArgument("vsfl_tanh_dense_bwd: x, y and g must be (groups..., samples, features)");
+  const int64_t k = x_dims.back(), n = y_dims.back();
+  if (n % 16 != 0 || k % 16 != 0 || n <= 0 || k <= 0)
+    return ffi::Error::InvalidArgument("vsfl_tanh_dense_bwd: the layer's inputs and outputs must be multiples of 16");
+  const int64_t groups = LeadingProduct(dk_dims, 2);
+  if (groups <= 0 || x.element_count() % (groups * k) != 0 || y.element_count() != x.element_count() / k * n ||
+      g.element_count() != y.element_count() || wt.element_count() != groups * n * k)
+    return ffi::Error::InvalidArgument("vsfl_tanh_dense_bwd: x, y and g must hold the same samples");
+  const int64_t samples = x.element_count() / (groups * k);
+  const int64_t chunks = std::max<int64_t>(1, samples / kGradChunk);
+  const int64_t per_chunk = (samples + chunks - 1) / chunks;
+  thread_local std::vector<float> scratch;
+  const size_t scratch_size = static_cast<size_t>(groups * (chunks - 1) * (k * n + n));
+  if (scratch.size() < scratch_size) scratch.resize(scratch_size);
+  float* const scratch_data = scratch.data();  // the pool threads must not name `scratch` (theirs)
+  float* dk = dk_out->typed_data();
+  float* db = db_out->typed_data();
+  auto partial = [&](int64_t grp, int64_t c, float** pk, float** pb) {
+    if (c == 0) {
+      *pk = dk + grp * k * n;
+      *pb = db + grp * n;
+    } else {
+      float* base = scratch_data + (grp * (chunks - 1) + (c - 1)) * (k * n + n);
+      *pk = base;
+      *pb = base + k * n;
+    }
+  };
+  ParallelFor(pool, groups * chunks, [&](int64_t item) {
+    const int64_t grp = item / chunks, c = item % chunks;
+    const int64_t s0 = c * per_chunk, s1 = std::min(samples, s0 + per_chunk);
+    float *pk, *pb;
+    partial(grp, c, &pk, &pb);
+    if (s1 > s0) {
+      const int64_t row0 = grp * samples + s0;
+      TanhDenseBwdChunk(x.typed_data() + row0 * k, y.typed_data() + row0 * n, g.typed_data() + row0 * n,
+                        wt.typed_data() + grp * n * k, s1 - s0, k, n, dx_out->typed_data() + row0 * k, pk, pb);
+    } else {
+      std::fill(pk, pk + k * n, 0.0f);
+      std::fill(pb, pb + n, 0.0f);
+    }
+  });
+  for (int64_t grp = 0; grp < groups; ++grp) {
+    for (int64_t c = 1; c < chunks; ++c) {
+      float *pk, *pb, *ok, *ob;
+      partial(grp, c, &pk, &pb);
+      partial(grp, 0, &ok, &ob);
+      for (int64_t i = 0; i < k * n; i += 16) Store(ok + i, Load<v16>(ok + i) + Load<v16>(pk + i));
+      for (int64_t j = 0; j < n; j += 16) Store(ob + j, Load<v16>(ob + j) + Load<v16>(pb + j));
+    }
+  }
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 #define VSFL_WEIGHT_ARGS                  \
@@ -1010,5 +1160,16 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VsflDenseGrads, DenseGrads,
                                   .Ctx<ffi::ThreadPool>()
                                   .Arg<ffi::Buffer<ffi::F32>>()    // x
                                   .Arg<ffi::Buffer<ffi::F32>>()    // g
+                                  .Ret<ffi::Buffer<ffi::F32>>()    // d kernel
+                                  .Ret<ffi::Buffer<ffi::F32>>());  // d bias
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(VsflTanhDenseBwd, TanhDenseBwd,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // x
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // y = tanh(x @ kernel + bias)
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // g = d loss / d y
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // kernel^T
+                                  .Ret<ffi::Buffer<ffi::F32>>()    // d x
                                   .Ret<ffi::Buffer<ffi::F32>>()    // d kernel
                                   .Ret<ffi::Buffer<ffi::F32>>());  // d bias
