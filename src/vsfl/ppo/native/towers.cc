@@ -898,30 +898,21 @@ void DenseGradsChunk(const float* x, const float* g, int64_t rows, int64_t k, in
   }
 }
 
-ffi::Error DenseGrads(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> g,
-                      ffi::ResultBuffer<ffi::F32> dk_out, ffi::ResultBuffer<ffi::F32> db_out) {
-  const auto x_dims = x.dimensions(), g_dims = g.dimensions(), dk_dims = dk_out->dimensions();
-  if (x_dims.size() < 2 || g_dims.size() != x_dims.size() || dk_dims.size() != x_dims.size())
-    return ffi::Error::InvalidArgument("vsfl_dense_grads: x and g must be (groups..., samples, features)");
-  const int64_t k = x_dims.back(), n = g_dims.back();
-  if (n % 16 != 0 || k <= 0)
-    return ffi::Error::InvalidArgument("vsfl_dense_grads: g's features must be a positive multiple of 16");
-  const int64_t groups = LeadingProduct(dk_dims, 2);
-  if (groups <= 0 || x.element_count() % (groups * k) != 0 || g.element_count() != x.element_count() / k * n)
-    return ffi::Error::InvalidArgument("vsfl_dense_grads: x and g must hold the same samples");
-  const int64_t samples = x.element_count() / (groups * k);
-  // The chunks depend on the sample count only, so the sums do not depend on the thread count.
+// Runs chunk(group, first_sample, samples, d kernel, d bias) over chunks of kGradChunk samples of
+// every group (the chunks depend on the sample count only, so the sums do not depend on the
+// thread count) and adds each group's chunk results into its outputs in a fixed order
+// (deterministic). Chunk 0 of each group writes the outputs; the others write scratch.
+template <typename Chunk>
+void SumOverSampleChunks(ffi::ThreadPool& pool, int64_t groups, int64_t samples, int64_t k, int64_t n, float* dk,
+                         float* db, const Chunk& chunk) {
   const int64_t chunks = std::max<int64_t>(1, samples / kGradChunk);
   const int64_t per_chunk = (samples + chunks - 1) / chunks;
-  // Chunk 0 of each group writes the outputs; the others write scratch, added below in order.
   // Reused between calls (each partial is overwritten in full); one per calling thread, as XLA
-  // may run this call for two layers at once.
+  // may run two such calls at once.
   thread_local std::vector<float> scratch;
   const size_t scratch_size = static_cast<size_t>(groups * (chunks - 1) * (k * n + n));
   if (scratch.size() < scratch_size) scratch.resize(scratch_size);
   float* const scratch_data = scratch.data();  // the pool threads must not name `scratch` (theirs)
-  float* dk = dk_out->typed_data();
-  float* db = db_out->typed_data();
   auto partial = [&](int64_t grp, int64_t c, float** pk, float** pb) {
     if (c == 0) {
       *pk = dk + grp * k * n;
@@ -937,10 +928,8 @@ ffi::Error DenseGrads(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer
     const int64_t s0 = c * per_chunk, s1 = std::min(samples, s0 + per_chunk);
     float *pk, *pb;
     partial(grp, c, &pk, &pb);
-    const float* xg = x.typed_data() + (grp * samples + s0) * k;
-    const float* gg = g.typed_data() + (grp * samples + s0) * n;
     if (s1 > s0) {
-      DenseGradsChunk(xg, gg, s1 - s0, k, n, pk, pb);
+      chunk(grp, s0, s1 - s0, pk, pb);
     } else {
       std::fill(pk, pk + k * n, 0.0f);
       std::fill(pb, pb + n, 0.0f);
@@ -955,6 +944,25 @@ ffi::Error DenseGrads(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer
       for (int64_t j = 0; j < n; j += 16) Store(ob + j, Load<v16>(ob + j) + Load<v16>(pb + j));
     }
   }
+}
+
+ffi::Error DenseGrads(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> g,
+                      ffi::ResultBuffer<ffi::F32> dk_out, ffi::ResultBuffer<ffi::F32> db_out) {
+  const auto x_dims = x.dimensions(), g_dims = g.dimensions(), dk_dims = dk_out->dimensions();
+  if (x_dims.size() < 2 || g_dims.size() != x_dims.size() || dk_dims.size() != x_dims.size())
+    return ffi::Error::InvalidArgument("vsfl_dense_grads: x and g must be (groups..., samples, features)");
+  const int64_t k = x_dims.back(), n = g_dims.back();
+  if (n % 16 != 0 || k <= 0)
+    return ffi::Error::InvalidArgument("vsfl_dense_grads: g's features must be a positive multiple of 16");
+  const int64_t groups = LeadingProduct(dk_dims, 2);
+  if (groups <= 0 || x.element_count() % (groups * k) != 0 || g.element_count() != x.element_count() / k * n)
+    return ffi::Error::InvalidArgument("vsfl_dense_grads: x and g must hold the same samples");
+  const int64_t samples = x.element_count() / (groups * k);
+  SumOverSampleChunks(pool, groups, samples, k, n, dk_out->typed_data(), db_out->typed_data(),
+                      [&](int64_t grp, int64_t s0, int64_t rows, float* dk, float* db) {
+                        const int64_t row0 = grp * samples + s0;
+                        DenseGradsChunk(x.typed_data() + row0 * k, g.typed_data() + row0 * n, rows, k, n, dk, db);
+                      });
   return ffi::Error::Success();
 }
 
@@ -1061,47 +1069,13 @@ ffi::Error TanhDenseBwd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buff
       g.element_count() != y.element_count() || wt.element_count() != groups * n * k)
     return ffi::Error::InvalidArgument("vsfl_tanh_dense_bwd: x, y and g must hold the same samples");
   const int64_t samples = x.element_count() / (groups * k);
-  const int64_t chunks = std::max<int64_t>(1, samples / kGradChunk);
-  const int64_t per_chunk = (samples + chunks - 1) / chunks;
-  thread_local std::vector<float> scratch;
-  const size_t scratch_size = static_cast<size_t>(groups * (chunks - 1) * (k * n + n));
-  if (scratch.size() < scratch_size) scratch.resize(scratch_size);
-  float* const scratch_data = scratch.data();  // the pool threads must not name `scratch` (theirs)
-  float* dk = dk_out->typed_data();
-  float* db = db_out->typed_data();
-  auto partial = [&](int64_t grp, int64_t c, float** pk, float** pb) {
-    if (c == 0) {
-      *pk = dk + grp * k * n;
-      *pb = db + grp * n;
-    } else {
-      float* base = scratch_data + (grp * (chunks - 1) + (c - 1)) * (k * n + n);
-      *pk = base;
-      *pb = base + k * n;
-    }
-  };
-  ParallelFor(pool, groups * chunks, [&](int64_t item) {
-    const int64_t grp = item / chunks, c = item % chunks;
-    const int64_t s0 = c * per_chunk, s1 = std::min(samples, s0 + per_chunk);
-    float *pk, *pb;
-    partial(grp, c, &pk, &pb);
-    if (s1 > s0) {
-      const int64_t row0 = grp * samples + s0;
-      TanhDenseBwdChunk(x.typed_data() + row0 * k, y.typed_data() + row0 * n, g.typed_data() + row0 * n,
-                        wt.typed_data() + grp * n * k, s1 - s0, k, n, dx_out->typed_data() + row0 * k, pk, pb);
-    } else {
-      std::fill(pk, pk + k * n, 0.0f);
-      std::fill(pb, pb + n, 0.0f);
-    }
-  });
-  for (int64_t grp = 0; grp < groups; ++grp) {
-    for (int64_t c = 1; c < chunks; ++c) {
-      float *pk, *pb, *ok, *ob;
-      partial(grp, c, &pk, &pb);
-      partial(grp, 0, &ok, &ob);
-      for (int64_t i = 0; i < k * n; i += 16) Store(ok + i, Load<v16>(ok + i) + Load<v16>(pk + i));
-      for (int64_t j = 0; j < n; j += 16) Store(ob + j, Load<v16>(ob + j) + Load<v16>(pb + j));
-    }
-  }
+  SumOverSampleChunks(pool, groups, samples, k, n, dk_out->typed_data(), db_out->typed_data(),
+                      [&](int64_t grp, int64_t s0, int64_t rows, float* dk, float* db) {
+                        const int64_t row0 = grp * samples + s0;
+                        TanhDenseBwdChunk(x.typed_data() + row0 * k, y.typed_data() + row0 * n,
+                                          g.typed_data() + row0 * n, wt.typed_data() + grp * n * k, rows, k, n,
+                                          dx_out->typed_data() + row0 * k, dk, db);
+                      });
   return ffi::Error::Success();
 }
 
