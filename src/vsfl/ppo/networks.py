@@ -274,12 +274,10 @@ class Tower(nn.Module):
             x = jnp.concatenate([pooled_sum, pooled_max, a], axis=-1)
 
         for i, width in enumerate(self.mlp_hidden):
-            if kernel == "native" and self.activation == "tanh" and native.supports_tanh_dense_bwd(x.shape[-1], width):
+            if kernel == "native" and native.supports_dense_grads(width):
                 layer = _DenseParameters(x.shape[-1], width, hidden_gain, name=f"mlp_{i}")()
-                x = tanh_affine(x, *layer)
-            elif kernel == "native" and native.supports_dense_grads(width):
-                layer = _DenseParameters(x.shape[-1], width, hidden_gain, name=f"mlp_{i}")()
-                x = act(hidden_affine(x, *layer))
+                fused = self.activation == "tanh" and native.supports_tanh_dense_bwd(x.shape[-1], width)
+                x = tanh_affine(x, *layer) if fused else act(hidden_affine(x, *layer))
             else:
                 x = act(_dense(width, hidden_gain, f"mlp_{i}")(x))
         head = _DenseParameters(x.shape[-1], self.outputs, self.head_gain, name="head")()

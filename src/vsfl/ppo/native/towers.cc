@@ -855,24 +855,50 @@ void GradTile(const float* x, int64_t ldx, const float* g, int64_t ldg, float* c
 
 using GradTileFn = void (*)(const float*, int64_t, const float*, int64_t, float*, int64_t, int64_t, bool);
 
-template <int R>
-GradTileFn GradTileFor(int cv) {
+// The instantiation of a register-tile kernel for `rows` (1..6) rows and `cv` (1..4) vectors of
+// columns: Kernel::Fn<R, CV> names it.
+template <typename Kernel, int R>
+auto TileFor(int cv) {
   switch (cv) {
-    case 1: return GradTile<R, 1>;
-    case 2: return GradTile<R, 2>;
-    case 3: return GradTile<R, 3>;
-    default: return GradTile<R, 4>;
+    case 1: return Kernel::template Fn<R, 1>;
+    case 2: return Kernel::template Fn<R, 2>;
+    case 3: return Kernel::template Fn<R, 3>;
+    default: return Kernel::template Fn<R, 4>;
   }
 }
 
-GradTileFn GradTileFor(int rows, int cv) {
+template <typename Kernel>
+auto TileFor(int rows, int cv) {
   switch (rows) {
-    case 1: return GradTileFor<1>(cv);
-    case 2: return GradTileFor<2>(cv);
-    case 3: return GradTileFor<3>(cv);
-    case 4: return GradTileFor<4>(cv);
-    case 5: return GradTileFor<5>(cv);
-    default: return GradTileFor<6>(cv);
+    case 1: return TileFor<Kernel, 1>(cv);
+    case 2: return TileFor<Kernel, 2>(cv);
+    case 3: return TileFor<Kernel, 3>(cv);
+    case 4: return TileFor<Kernel, 4>(cv);
+    case 5: return TileFor<Kernel, 5>(cv);
+    default: return TileFor<Kernel, 6>(cv);
+  }
+}
+
+struct GradTiles {
+  template <int R, int CV>
+  static constexpr GradTileFn Fn = GradTile<R, CV>;
+};
+
+// Adds one cache block's weight gradients: dk [K, N] (+)= xb^T gb (overwritten unless
+// accumulate) and db [N] += the column sums of gb, for xb [block, K] and gb [block, N].
+void AddBlockGrads(const float* xb, const float* gb, int64_t block, int64_t k, int64_t n, bool accumulate,
+                   float* dk, float* db) {
+  for (int64_t i0 = 0; i0 < k; i0 += kTileRows) {
+    const int r = static_cast<int>(std::min<int64_t>(kTileRows, k - i0));
+    for (int64_t j0 = 0; j0 < n; j0 += 64) {
+      const int cv = static_cast<int>(std::min<int64_t>(64, n - j0) / 16);
+      TileFor<GradTiles>(r, cv)(xb + i0, k, gb + j0, n, dk + i0 * n + j0, n, block, accumulate);
+    }
+  }
+  for (int64_t j = 0; j < n; j += 16) {
+    v16 sum = Load<v16>(db + j);
+    for (int64_t m = 0; m < block; ++m) sum += Load<v16>(gb + m * n + j);
+    Store(db + j, sum);
   }
 }
 
@@ -883,18 +909,7 @@ void DenseGradsChunk(const float* x, const float* g, int64_t rows, int64_t k, in
     const int64_t block = std::min<int64_t>(kBlockRows, rows - m0);
     const float* xb = x + m0 * k;
     const float* gb = g + m0 * n;
-    for (int64_t i0 = 0; i0 < k; i0 += kTileRows) {
-      const int r = static_cast<int>(std::min<int64_t>(kTileRows, k - i0));
-      for (int64_t j0 = 0; j0 < n; j0 += 64) {
-        const int cv = static_cast<int>(std::min<int64_t>(64, n - j0) / 16);
-        GradTileFor(r, cv)(xb + i0, k, gb + j0, n, dk + i0 * n + j0, n, block, m0 > 0);
-      }
-    }
-    for (int64_t j = 0; j < n; j += 16) {
-      v16 sum = Load<v16>(db + j);
-      for (int64_t m = 0; m < block; ++m) sum += Load<v16>(gb + m * n + j);
-      Store(db + j, sum);
-    }
+    AddBlockGrads(xb, gb, block, k, n, m0 > 0, dk, db);
   }
 }
 
@@ -991,26 +1006,10 @@ void ProductTile(const float* a, int64_t lda, const float* b, int64_t ldb, float
 
 using ProductTileFn = void (*)(const float*, int64_t, const float*, int64_t, float*, int64_t, int64_t);
 
-template <int R>
-ProductTileFn ProductTileFor(int cv) {
-  switch (cv) {
-    case 1: return ProductTile<R, 1>;
-    case 2: return ProductTile<R, 2>;
-    case 3: return ProductTile<R, 3>;
-    default: return ProductTile<R, 4>;
-  }
-}
-
-ProductTileFn ProductTileFor(int rows, int cv) {
-  switch (rows) {
-    case 1: return ProductTileFor<1>(cv);
-    case 2: return ProductTileFor<2>(cv);
-    case 3: return ProductTileFor<3>(cv);
-    case 4: return ProductTileFor<4>(cv);
-    case 5: return ProductTileFor<5>(cv);
-    default: return ProductTileFor<6>(cv);
-  }
-}
+struct ProductTiles {
+  template <int R, int CV>
+  static constexpr ProductTileFn Fn = ProductTile<R, CV>;
+};
 
 // One chunk of `rows` samples: dx rows (overwritten), dk and db (overwritten) from x [rows, k],
 // y and g [rows, n], wt [n, k].
@@ -1032,24 +1031,13 @@ void TanhDenseBwdChunk(const float* x, const float* y, const float* g, const flo
       }
     }
     const float* xb = x + m0 * k;
-    for (int64_t i0 = 0; i0 < k; i0 += kTileRows) {
-      const int r = static_cast<int>(std::min<int64_t>(kTileRows, k - i0));
-      for (int64_t j0 = 0; j0 < n; j0 += 64) {
-        const int cv = static_cast<int>(std::min<int64_t>(64, n - j0) / 16);
-        GradTileFor(r, cv)(xb + i0, k, gp + j0, n, dk + i0 * n + j0, n, block, m0 > 0);
-      }
-    }
-    for (int64_t j = 0; j < n; j += 16) {
-      v16 sum = Load<v16>(db + j);
-      for (int64_t m = 0; m < block; ++m) sum += Load<v16>(gp + m * n + j);
-      Store(db + j, sum);
-    }
+    AddBlockGrads(xb, gp, block, k, n, m0 > 0, dk, db);
     float* dxb = dx + m0 * k;
     for (int64_t i0 = 0; i0 < block; i0 += kTileRows) {
       const int r = static_cast<int>(std::min<int64_t>(kTileRows, block - i0));
       for (int64_t j0 = 0; j0 < k; j0 += 64) {
         const int cv = static_cast<int>(std::min<int64_t>(64, k - j0) / 16);
-        ProductTileFor(r, cv)(gp + i0 * n, n, wt + j0, k, dxb + i0 * k + j0, k, n);
+        TileFor<ProductTiles>(r, cv)(gp + i0 * n, n, wt + j0, k, dxb + i0 * k + j0, k, n);
       }
     }
   }
