@@ -99,6 +99,55 @@ def test_native_frame_budget_matches_the_xla_kernel():
     assert np.abs(np.asarray(results["xla"][0].position) - np.asarray(results["native"][0].position)).max() < 1e-3
 
 
+def _same_bits(a, b) -> bool:
+    return all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)))
+
+
+def _at_rest(before, after) -> np.ndarray:
+    """Per scene: one frame changed none of the floats (bit for bit) nor which blocks touch."""
+    n = before.position.shape[0]
+    rest = np.asarray(before.age == 0) == np.asarray(after.age == 0)
+    rest = rest.all(axis=1)
+    for x, y in zip(jax.tree.leaves(before), jax.tree.leaves(after)):
+        x, y = np.asarray(x).reshape(n, -1), np.asarray(y).reshape(n, -1)
+        if x.dtype == np.float32:
+            rest &= (x.view(np.int32) == y.view(np.int32)).all(axis=1)
+    return rest
+
+
+@pytest.mark.parametrize("slots", [1, 2, 3])
+def test_balls_at_rest_are_finished_in_closed_form_with_the_same_bits(slots):
+    """A call of many frames finishes the scenes whose ball is at rest after one frame, and
+    regroups the others; one-frame calls step every scene. Both must give the same bits."""
+    levels, state = scenes(60, seed=slots)
+    n = levels.ball.shape[0]
+    params = jax_sim.PhysicsParams(kernel="native", contact_slots=slots)
+
+    def runner(frames):
+        return jax.jit(jax.vmap(lambda s, lv, b: jax_sim.run_frames(s, E.scene_of(lv), params, frames, b, 600.0)))
+
+    run_chunk, run_frame = runner(CHUNK), runner(1)
+    remove = jax.jit(jax.vmap(jax_sim.eliminate))
+    rng = np.random.default_rng(slots)
+    chunked = stepped = state
+    rest_at_start = 0
+    for call in range(40):  # 960 frames: most balls settle, some fall out
+        if call == 15:  # a click between calls wakes the scenes whose block goes
+            block = jnp.asarray(rng.integers(0, levels.block_exists.shape[1], n), jnp.int32)
+            chunked, stepped = remove(chunked, block), remove(stepped, block)
+        budget = np.where(rng.random(n) < 0.8, CHUNK, rng.integers(0, CHUNK, n)).astype(np.int32)
+        one_frame, _ = run_frame(chunked, levels, jnp.ones(n, jnp.int32))
+        rest_at_start += int(_at_rest(chunked, one_frame).sum())
+        chunked, ran = run_chunk(chunked, levels, jnp.asarray(budget))
+        ran_frames = np.zeros(n, np.int32)
+        for frame in range(CHUNK):
+            stepped, ran_one = run_frame(stepped, levels, jnp.asarray((frame < budget).astype(np.int32)))
+            ran_frames += np.asarray(ran_one)
+        assert _same_bits(chunked, stepped), f"call {call}: the states differ"
+        np.testing.assert_array_equal(np.asarray(ran), ran_frames)
+    assert rest_at_start > 0.2 * 40 * n  # the closed form was exercised, many times
+
+
 def test_unknown_kernel_names_are_refused(monkeypatch):
     with pytest.raises(ValueError, match="unknown physics kernel 'gpu'.*auto, xla, native"):
         jax_sim.resolve_kernel("gpu")

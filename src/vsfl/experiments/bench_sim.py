@@ -6,8 +6,8 @@ reported apart):
 
 * JAX physics: frames/s at several batch sizes (random eliminations at random frames, so
   balls roll, collide and fall); batches split over all local devices with `jax.pmap`.
-* JAX env: policy decisions (agent steps) per second with uniformly random actions and
-  auto-reset, a whole rollout of `decisions` steps per call.
+* JAX env: policy decisions (agent steps) per second with uniformly random actions (drawn for
+  the whole rollout at once) and auto-reset, a whole rollout of `decisions` steps per call.
 * The pymunk backend (`PymunkGame` frames, `PymunkEnv` decisions), one environment.
 * The `iphyre` package's own on-the-fly environment (fps = 10, one 0.1 s step per action):
   I-PHYRE's gym wrapper is not in the PyPI package, so it is rebuilt here exactly as its
@@ -114,23 +114,25 @@ def bench_env(batch: int, decisions: int, repeats: int, seed: int = 0, kernel: s
     level = from_level(template())
 
     def frames_of_rollout(key, state, env_level):
-        def body(carry, key):
+        # The rollout's random actions in one draw (a per-step key split and draw cost as much
+        # as the env step itself without the physics).
+        actions = jax.random.randint(key, (decisions,), 0, C.NUM_ACTIONS)
+
+        def body(carry, action):
             state, frames = carry
             # The env's level from the loop-invariant argument, as `vsfl.ppo.rollout.make_play`
             # does: what depends on the level alone is computed once, outside the loop.
             state = state.replace(level=env_level)
-            k_act, k_step = jax.random.split(key)
-            action = jax.random.randint(k_act, (), 0, C.NUM_ACTIONS)
-            _obs, new_state, _, term, trunc, _info = E.step(k_step, state, action, params)
+            _obs, new_state, _, term, trunc, _info = E.step(key, state, action, params)
             ran = new_state.frame - state.frame
-            _, reset_state = E.reset_to_level(k_step, level, params)
+            _, reset_state = E.reset_to_level(key, level, params)
             # Auto-reset onto the same level: keep the level's leaves (see vsfl.ppo.rollout).
             reset_state = reset_state.replace(level=new_state.level)
             done = term | trunc
             new_state = jax.tree.map(lambda r, s: jnp.where(done, r, s), reset_state, new_state)
             return (new_state, frames + ran), None
 
-        (state, frames), _ = jax.lax.scan(body, (state, jnp.int32(0)), jax.random.split(key, decisions))
+        (state, frames), _ = jax.lax.scan(body, (state, jnp.int32(0)), actions)
         return state, frames
 
     devices = jax.local_device_count()

@@ -3,10 +3,16 @@
 //
 // Why: XLA:CPU runs the JAX kernel as a sequence of fused loops that each stream the whole
 // batch through memory, frame after frame. Here each group of `kWidth` scenes runs ALL its
-// frames with its state in registers and L1 before the next group starts, using GCC vector
-// extensions: a group is kPack vectors of kNative floats (AVX-512 registers when the CPU has
-// them). The sequential-impulse solver is one long chain of dependent operations per vector;
-// kPack = 4 independent chains keep the vector units busy (measured: 2x over one vector).
+// frames with its state in L1 before the next group starts, using GCC vector extensions: a
+// group is kPack vectors of kNative floats (AVX-512 registers when the CPU has them).
+// - The narrow phase and the pre-step run one vector at a time, so that their working set (the
+//   contact slots being filled) stays in registers; a block that no lane of a vector touches
+//   only ages.
+// - The sequential-impulse solver is one long chain of dependent operations per vector; it
+//   interleaves the kPack = 4 vectors' independent chains to keep the vector units busy
+//   (measured: 2x over one vector). A slot that no lane of a vector uses is skipped: its
+//   impulses and its normal are exactly zero, so it would change nothing.
+// - Scenes whose ball is at rest are finished in closed form after one frame (see run_call).
 //
 // Contract (all arrays row-major, lanes = scenes, L lanes, N blocks):
 //   ball      f32 (9, L): x, y, vx, vy, angle, w, bias vx, bias vy, bias w
@@ -28,6 +34,11 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <vector>
+
+#if defined(__AVX512F__)
+#include <immintrin.h>
+#endif
 
 #include "xla/ffi/api/ffi.h"
 
@@ -95,12 +106,6 @@ VSFL_COMPARE(==)
 VSFL_COMPARE(!=)
 #undef VSFL_COMPARE
 
-inline vf operator-(const vf& a) {
-  vf r;
-  for (int g = 0; g < kPack; ++g) r.h[g] = -a.h[g];
-  return r;
-}
-
 inline vf splat(float a) {
   vf r;
   for (int g = 0; g < kPack; ++g) r.h[g] = hf{} + a;
@@ -114,20 +119,6 @@ inline vi splati(int32_t a) {
 inline vf select(const vi& mask, const vf& a, const vf& b) {
   vf r;
   for (int g = 0; g < kPack; ++g) r.h[g] = mask.h[g] ? a.h[g] : b.h[g];
-  return r;
-}
-inline vi selecti(const vi& mask, const vi& a, const vi& b) {
-  vi r;
-  for (int g = 0; g < kPack; ++g) r.h[g] = mask.h[g] ? a.h[g] : b.h[g];
-  return r;
-}
-inline vf vmax(const vf& a, const vf& b) { return select(a > b, a, b); }  // jnp.maximum, non-NaN inputs
-inline vf vmin(const vf& a, const vf& b) { return select(a < b, a, b); }
-inline vf vsqrt(const vf& a) {
-  vf r;
-  for (int g = 0; g < kPack; ++g) {
-    for (int l = 0; l < kNative; ++l) r.h[g][l] = std::sqrt(a.h[g][l]);
-  }
   return r;
 }
 inline bool any(const vi& mask) {
@@ -146,24 +137,36 @@ struct Rows {
   T* row(int64_t r) const { return data + r * lanes; }
 };
 
-// Load kWidth lanes starting at `lane0`; past `lanes`, repeat the last valid lane.
+// The lanes of one group: kWidth consecutive lanes from `first`, or kWidth entries of a list of
+// lane indices from `first`; `count` of them are valid (a partial last group repeats its last
+// valid lane and stores only the valid ones).
+struct LaneMap {
+  const int32_t* index;  // nullptr: consecutive lanes
+  int64_t first, count;
+  int64_t lane(int l) const {
+    const int64_t j = first + std::min<int64_t>(l, count - 1);
+    return index ? index[j] : j;
+  }
+  bool contiguous() const { return index == nullptr && count == kWidth; }
+};
+
 template <typename V, typename T>
-inline V load(const T* row, int64_t lane0, int64_t lanes) {
+inline V load(const T* row, const LaneMap& map) {
   V v;
-  if (lane0 + kWidth <= lanes) {
-    std::memcpy(&v, row + lane0, sizeof(V));
+  if (map.contiguous()) {
+    std::memcpy(&v, row + map.first, sizeof(V));
   } else {
-    for (int l = 0; l < kWidth; ++l) v.set(l, row[std::min<int64_t>(lane0 + l, lanes - 1)]);
+    for (int l = 0; l < kWidth; ++l) v.set(l, row[map.lane(l)]);
   }
   return v;
 }
 
 template <typename V, typename T>
-inline void store(T* row, int64_t lane0, int64_t lanes, V v) {
-  if (lane0 + kWidth <= lanes) {
-    std::memcpy(row + lane0, &v, sizeof(V));
+inline void store(T* row, const LaneMap& map, V v) {
+  if (map.contiguous()) {
+    std::memcpy(row + map.first, &v, sizeof(V));
   } else {
-    for (int l = 0; lane0 + l < lanes; ++l) row[lane0 + l] = v.get(l);
+    for (int l = 0; l < map.count; ++l) row[map.lane(l)] = v.get(l);
   }
 }
 
@@ -194,180 +197,300 @@ struct GroupScene {
   vf inv_mass, tangent_mass, spin, min_dist;
 };
 
-// One Chipmunk step of length scene.dt: see the module docstring of jax_sim.py. `slots` is a
-// template parameter so that the per-slot arrays below live in registers.
-// `unit_mass`: every scene of the group has ball mass 1, so the products by the mass and by its
-// inverse (exactly 1) are left out; x * 1.0f == x, so the results are the same bits.
+// One SIMD vector of kNative lanes: the operations of the Pack helpers above, per vector.
+inline hf hsplat(float a) { return hf{} + a; }
+inline hi hsplati(int32_t a) { return hi{} + a; }
+inline hf hsel(hi mask, hf a, hf b) { return mask ? a : b; }
+inline hi hseli(hi mask, hi a, hi b) { return mask ? a : b; }
+inline hf hmax(hf a, hf b) { return a > b ? a : b; }  // jnp.maximum for non-NaN inputs (MAXPS)
+inline hf hmin(hf a, hf b) { return a < b ? a : b; }
+inline hf hsqrt(hf a) {
+  hf r;
+  for (int l = 0; l < kNative; ++l) r[l] = std::sqrt(a[l]);
+  return r;
+}
+inline bool hany(hi mask) {
+#if defined(__AVX512F__)
+  static_assert(sizeof(hi) == sizeof(__m512i), "one AVX-512 register per vector");
+  return _mm512_test_epi32_mask(reinterpret_cast<__m512i>(mask), reinterpret_cast<__m512i>(mask)) != 0;
+#endif
+  int32_t bits = 0;
+  for (int l = 0; l < kNative; ++l) bits |= mask[l];
+  return bits != 0;
+}
+
+// What the narrow phase and pre-step of one vector hand to the solver and the write-back.
+struct VectorContacts {
+  hf nx[kMaxSlots], ny[kMaxSlots], bias[kMaxSlots], bounce[kMaxSlots], jn[kMaxSlots], jt[kMaxSlots];
+  hi used[kMaxSlots];
+  hi rank[kMaxBlocks];  // slot of each block per lane (-1: not touching); valid for `touched` blocks
+  uint32_t touched;     // bit i: block i touches the ball in at least one lane of the vector
+  bool live[kMaxSlots]; // slot k is used in at least one lane of the vector
+};
+
+// Steps 1-5 of one Chipmunk step (see chipmunk_step) for vector g of the group.
 template <int slots, bool unit_mass>
-inline void chipmunk_step(Group& s, const GroupScene& c, const Settings& cfg, const BlockList& present) {
-  auto by_mass = [&c](vf x) { return unit_mass ? x : x * c.mass; };
-  auto by_inv_mass = [&c](vf x) { return unit_mass ? x : x * c.inv_mass; };
-  const vf zero = splat(0.0f), one = splat(1.0f);
-  const vf dt = c.dt;
+inline void collide_vector(Group& s, const GroupScene& c, const Settings& cfg, const BlockList& present, int g,
+                           VectorContacts& out) {
+  const hf zero = hsplat(0.0f), one = hsplat(1.0f);
+  const hf dt = c.dt.h[g];
+  const hf inv_mass = c.inv_mass.h[g];
+  auto by_inv_mass = [&inv_mass](hf x) { return unit_mass ? x : x * inv_mass; };
 
   // 1. Positions, with last step's velocity and bias velocity.
-  s.x = s.x + (s.vx + s.bvx) * dt;
-  s.y = s.y + (s.vy + s.bvy) * dt;
-  s.angle = s.angle + (s.w + s.bw) * dt;
+  const hf x = s.x.h[g] + (s.vx.h[g] + s.bvx.h[g]) * dt;
+  const hf y = s.y.h[g] + (s.vy.h[g] + s.bvy.h[g]) * dt;
+  s.x.h[g] = x;
+  s.y.h[g] = y;
+  s.angle.h[g] = s.angle.h[g] + (s.w.h[g] + s.bw.h[g]) * dt;
 
   // 2. Narrow phase and slot assignment (touching blocks of lowest index first).
-  vi rank[kMaxBlocks];
-  vf slot_dx[kMaxSlots], slot_dy[kMaxSlots], slot_dsq[kMaxSlots], slot_jn[kMaxSlots], slot_jt[kMaxSlots];
-  vf slot_sdx[kMaxSlots], slot_sdy[kMaxSlots];
-  vi slot_warm[kMaxSlots], used[kMaxSlots];
+  hf slot_dx[kMaxSlots], slot_dy[kMaxSlots], slot_dsq[kMaxSlots], slot_jn[kMaxSlots], slot_jt[kMaxSlots];
+  hf slot_sdx[kMaxSlots], slot_sdy[kMaxSlots];
+  hi slot_warm[kMaxSlots], used[kMaxSlots];
   for (int k = 0; k < slots; ++k) {
     slot_dx[k] = slot_dy[k] = slot_dsq[k] = slot_jn[k] = slot_jt[k] = slot_sdx[k] = slot_sdy[k] = zero;
-    slot_warm[k] = used[k] = splati(0);
+    slot_warm[k] = used[k] = hsplati(0);
   }
-  vi count = splati(0);
-  const vf min_dist_sq = c.min_dist * c.min_dist;
+  hi count = hsplati(0);
+  const hf min_dist = c.min_dist.h[g];
+  const hf min_dist_sq = min_dist * min_dist;
+  const hi never = hsplati(static_cast<int32_t>(cfg.never_touched));
+  const hi persistence = hsplati(static_cast<int32_t>(cfg.persistence));
+  out.touched = 0;
   for (int b = 0; b < present.count; ++b) {
     const int i = present.index[b];
-    vf t = (c.dx[i] * (s.x - c.ax[i]) + c.dy[i] * (s.y - c.ay[i])) * c.inv_length_sq[i];
-    t = vmin(vmax(t, zero), one);
-    const vf delta_x = c.ax[i] + c.dx[i] * t - s.x;
-    const vf delta_y = c.ay[i] + c.dy[i] * t - s.y;
-    const vf dist_sq = delta_x * delta_x + delta_y * delta_y;
-    const vi touching = (s.active[i] != 0) & (dist_sq < min_dist_sq);
-    vi age = s.age[i] + 1;
-    age = selecti(age < static_cast<int32_t>(cfg.never_touched), age, splati(static_cast<int32_t>(cfg.never_touched)));
-    const vi keep = age <= static_cast<int32_t>(cfg.persistence);
-    const vf cached_jn = select(keep, s.jn[i], zero);
-    const vf cached_jt = select(keep, s.jt[i], zero);
-    const vi warm = age == 1;
-    rank[i] = selecti(touching, count, splati(-1));
+    const hf ax = c.ax[i].h[g], ay = c.ay[i].h[g], dx = c.dx[i].h[g], dy = c.dy[i].h[g];
+    hf t = (dx * (x - ax) + dy * (y - ay)) * c.inv_length_sq[i].h[g];
+    t = hmin(hmax(t, zero), one);
+    const hf delta_x = ax + dx * t - x;
+    const hf delta_y = ay + dy * t - y;
+    const hf dist_sq = delta_x * delta_x + delta_y * delta_y;
+    const hi touching = (s.active[i].h[g] != 0) & (dist_sq < min_dist_sq);
+    hi age = s.age[i].h[g] + 1;
+    age = hseli(age < never, age, never);
+    if (!hany(touching)) {  // no lane touches: no slot changes
+      s.age[i].h[g] = age;
+      continue;
+    }
+    out.touched |= 1u << i;
+    const hi keep = age <= persistence;
+    const hf cached_jn = hsel(keep, s.jn[i].h[g], zero);
+    const hf cached_jt = hsel(keep, s.jt[i].h[g], zero);
+    const hi warm = age == 1;
+    const hi rank = hseli(touching, count, hsplati(-1));
+    out.rank[i] = rank;
     count = count - touching;  // touching is -1 where true
     for (int k = 0; k < slots; ++k) {
-      const vi mine = rank[i] == k;
-      slot_dx[k] = select(mine, delta_x, slot_dx[k]);
-      slot_dy[k] = select(mine, delta_y, slot_dy[k]);
-      slot_dsq[k] = select(mine, dist_sq, slot_dsq[k]);
-      slot_jn[k] = select(mine, cached_jn, slot_jn[k]);
-      slot_jt[k] = select(mine, cached_jt, slot_jt[k]);
-      slot_sdx[k] = select(mine, c.dx[i], slot_sdx[k]);
-      slot_sdy[k] = select(mine, c.dy[i], slot_sdy[k]);
+      const hi mine = rank == k;
+      slot_dx[k] = hsel(mine, delta_x, slot_dx[k]);
+      slot_dy[k] = hsel(mine, delta_y, slot_dy[k]);
+      slot_dsq[k] = hsel(mine, dist_sq, slot_dsq[k]);
+      slot_jn[k] = hsel(mine, cached_jn, slot_jn[k]);
+      slot_jt[k] = hsel(mine, cached_jt, slot_jt[k]);
+      slot_sdx[k] = hsel(mine, dx, slot_sdx[k]);
+      slot_sdy[k] = hsel(mine, dy, slot_sdy[k]);
       slot_warm[k] = slot_warm[k] | (mine & warm);
       used[k] = used[k] | mine;
     }
-    s.age[i] = selecti(touching, splati(0), age);
+    s.age[i].h[g] = hseli(touching, hsplati(0), age);
   }
-
-  const vi never = splati(static_cast<int32_t>(cfg.never_touched));
   for (int b = 0; b < present.absent_count; ++b) {
     const int i = present.absent[b];
-    const vi age = s.age[i] + 1;
-    s.age[i] = selecti(age < never, age, never);
+    const hi age = s.age[i].h[g] + 1;
+    s.age[i].h[g] = hseli(age < never, age, never);
   }
 
-  // 3. Pre-step each slot.
-  vf nx[kMaxSlots], ny[kMaxSlots], bias[kMaxSlots], bounce[kMaxSlots];
+  // 3. Pre-step each slot that some lane uses (an unused slot changes nothing in steps 5-6:
+  //    its impulses are zero and so is its normal, exactly).
+  const hf vx = s.vx.h[g], vy = s.vy.h[g];
   for (int k = 0; k < slots; ++k) {
-    const vf dist = vsqrt(slot_dsq[k]);
-    const vi safe = dist > zero;
-    const vf inv_dist = one / select(safe, dist, one);
-    const vf inv_seg = one / vsqrt(vmax(slot_sdx[k] * slot_sdx[k] + slot_sdy[k] * slot_sdy[k], splat(1e-12f)));
-    nx[k] = select(safe, slot_dx[k] * inv_dist, slot_sdy[k] * inv_seg);
-    ny[k] = select(safe, slot_dy[k] * inv_dist, -slot_sdx[k] * inv_seg);
-    const vf separation = dist - c.min_dist;
-    bias[k] = -c.bias_coef * vmin(zero, separation + c.slop) / dt;
-    bounce[k] = -(s.vx * nx[k] + s.vy * ny[k]) * c.elasticity;
+    out.used[k] = used[k];
+    out.live[k] = hany(used[k]);
+    if (!out.live[k]) continue;
+    const hf dist = hsqrt(slot_dsq[k]);
+    const hi safe = dist > zero;
+    const hf inv_dist = one / hsel(safe, dist, one);
+    const hf inv_seg = one / hsqrt(hmax(slot_sdx[k] * slot_sdx[k] + slot_sdy[k] * slot_sdy[k], hsplat(1e-12f)));
+    const hf nx = hsel(safe, slot_dx[k] * inv_dist, slot_sdy[k] * inv_seg);
+    const hf ny = hsel(safe, slot_dy[k] * inv_dist, -slot_sdx[k] * inv_seg);
+    const hf separation = dist - min_dist;
+    out.nx[k] = nx;
+    out.ny[k] = ny;
+    out.bias[k] = -c.bias_coef.h[g] * hmin(zero, separation + c.slop.h[g]) / dt;
+    out.bounce[k] = -(vx * nx + vy * ny) * c.elasticity.h[g];
+    out.jn[k] = slot_jn[k];
+    out.jt[k] = slot_jt[k];
   }
 
   // 4. Velocities.
-  s.vx = s.vx + c.gx * dt;
-  s.vy = s.vy + c.gy * dt;
-  s.bvx = zero;
-  s.bvy = zero;
-  s.bw = zero;
-
-  vi any_used = splati(0);
-  // Slots that no scene of the group uses change nothing in steps 5-6: solve only the others.
-  bool live[kMaxSlots];
-  bool any_live = false;
-  for (int k = 0; k < slots; ++k) {
-    live[k] = any(used[k]);
-    any_live = any_live || live[k];
-  }
-  if (!any_live) return;
+  hf new_vx = vx + c.gx.h[g] * dt;
+  hf new_vy = vy + c.gy.h[g] * dt;
+  hf w = s.w.h[g];
+  s.bvx.h[g] = zero;
+  s.bvy.h[g] = zero;
+  s.bw.h[g] = zero;
 
   // 5. Warm start.
+  const hf spin = c.spin.h[g];
   for (int k = 0; k < slots; ++k) {
-    const vi on = used[k] & slot_warm[k];
-    const vf jn_k = select(on, slot_jn[k], zero), jt_k = select(on, slot_jt[k], zero);
-    s.vx = s.vx - by_inv_mass(nx[k] * jn_k - ny[k] * jt_k);
-    s.vy = s.vy - by_inv_mass(ny[k] * jn_k + nx[k] * jt_k);
-    s.w = s.w - c.spin * jt_k;
+    if (!out.live[k]) continue;
+    const hi on = used[k] & slot_warm[k];
+    const hf jn_k = hsel(on, slot_jn[k], zero), jt_k = hsel(on, slot_jt[k], zero);
+    new_vx = new_vx - by_inv_mass(out.nx[k] * jn_k - out.ny[k] * jt_k);
+    new_vy = new_vy - by_inv_mass(out.ny[k] * jn_k + out.nx[k] * jt_k);
+    w = w - spin * jt_k;
   }
+  s.vx.h[g] = new_vx;
+  s.vy.h[g] = new_vy;
+  s.w.h[g] = w;
+}
 
-  // 6. Sequential impulses, iteration-major, contacts in slot order.
-  vf jn[kMaxSlots], jt[kMaxSlots], jb[kMaxSlots];
-  for (int k = 0; k < slots; ++k) {
-    jn[k] = slot_jn[k];
-    jt[k] = slot_jt[k];
-    jb[k] = zero;
+// Step 6 for vectors g0 .. g0 + kSolve - 1 of the group: their dependency chains interleave.
+constexpr int kSolve = kPack;
+
+template <int slots, bool unit_mass>
+inline void solve_vectors(Group& s, const GroupScene& c, const Settings& cfg, VectorContacts* ct, int g0) {
+  const hf zero = hsplat(0.0f);
+  hf vx[kSolve], vy[kSolve], w[kSolve], bvx[kSolve], bvy[kSolve];
+  hf jn[slots][kSolve], jt[slots][kSolve], jb[slots][kSolve];
+  for (int p = 0; p < kSolve; ++p) {
+    vx[p] = s.vx.h[g0 + p];
+    vy[p] = s.vy.h[g0 + p];
+    w[p] = s.w.h[g0 + p];
+    bvx[p] = bvy[p] = zero;
+    for (int k = 0; k < slots; ++k) {
+      jn[k][p] = ct[g0 + p].jn[k];
+      jt[k][p] = ct[g0 + p].jt[k];
+      jb[k][p] = zero;
+    }
   }
   for (int64_t it = 0; it < cfg.iterations; ++it) {
     for (int k = 0; k < slots; ++k) {
-      if (!live[k]) continue;
-      const vf v_n = s.vx * nx[k] + s.vy * ny[k];
-      const vf v_t = s.vy * nx[k] - s.vx * ny[k] + c.radius * s.w;
-      const vf jn_new = vmax(jn[k] + by_mass(v_n - bounce[k]), zero);
-      const vf jt_max = c.friction * jn_new;
-      const vf jt_new = vmin(vmax(jt[k] + v_t * c.tangent_mass, -jt_max), jt_max);
-      const vf djn = select(used[k], jn_new - jn[k], zero);
-      const vf djt = select(used[k], jt_new - jt[k], zero);
-      const vf jb_new = vmax(jb[k] + by_mass(bias[k] + s.bvx * nx[k] + s.bvy * ny[k]), zero);
-      const vf djb = select(used[k], jb_new - jb[k], zero);
-      s.vx = s.vx - by_inv_mass(nx[k] * djn - ny[k] * djt);
-      s.vy = s.vy - by_inv_mass(ny[k] * djn + nx[k] * djt);
-      s.w = s.w - c.spin * djt;
-      s.bvx = s.bvx - by_inv_mass(nx[k] * djb);
-      s.bvy = s.bvy - by_inv_mass(ny[k] * djb);
-      jn[k] = jn[k] + djn;
-      jt[k] = jt[k] + djt;
-      jb[k] = jb[k] + djb;
+#pragma GCC unroll 8
+      for (int p = 0; p < kSolve; ++p) {
+        const VectorContacts& q = ct[g0 + p];
+        if (!q.live[k]) continue;
+        const int g = g0 + p;
+        const hf mass = c.mass.h[g], inv_mass = c.inv_mass.h[g];
+        auto by_mass = [&mass](hf x) { return unit_mass ? x : x * mass; };
+        auto by_inv_mass = [&inv_mass](hf x) { return unit_mass ? x : x * inv_mass; };
+        const hf nx = q.nx[k], ny = q.ny[k];
+        const hf v_n = vx[p] * nx + vy[p] * ny;
+        const hf v_t = vy[p] * nx - vx[p] * ny + c.radius.h[g] * w[p];
+        const hf jn_new = hmax(jn[k][p] + by_mass(v_n - q.bounce[k]), zero);
+        const hf jt_max = c.friction.h[g] * jn_new;
+        const hf jt_new = hmin(hmax(jt[k][p] + v_t * c.tangent_mass.h[g], -jt_max), jt_max);
+        const hf djn = hsel(q.used[k], jn_new - jn[k][p], zero);
+        const hf djt = hsel(q.used[k], jt_new - jt[k][p], zero);
+        const hf jb_new = hmax(jb[k][p] + by_mass(q.bias[k] + bvx[p] * nx + bvy[p] * ny), zero);
+        const hf djb = hsel(q.used[k], jb_new - jb[k][p], zero);
+        vx[p] = vx[p] - by_inv_mass(nx * djn - ny * djt);
+        vy[p] = vy[p] - by_inv_mass(ny * djn + nx * djt);
+        w[p] = w[p] - c.spin.h[g] * djt;
+        bvx[p] = bvx[p] - by_inv_mass(nx * djb);
+        bvy[p] = bvy[p] - by_inv_mass(ny * djb);
+        jn[k][p] = jn[k][p] + djn;
+        jt[k][p] = jt[k][p] + djt;
+        jb[k][p] = jb[k][p] + djb;
+      }
     }
   }
-
-  // Write the slots' accumulated impulses back to their blocks.
-  for (int b = 0; b < present.count; ++b) {
-    const int i = present.index[b];
+  for (int p = 0; p < kSolve; ++p) {
+    s.vx.h[g0 + p] = vx[p];
+    s.vy.h[g0 + p] = vy[p];
+    s.w.h[g0 + p] = w[p];
+    s.bvx.h[g0 + p] = bvx[p];
+    s.bvy.h[g0 + p] = bvy[p];
     for (int k = 0; k < slots; ++k) {
-      if (!live[k]) continue;
-      const vi mine = rank[i] == k;
-      s.jn[i] = select(mine, jn[k], s.jn[i]);
-      s.jt[i] = select(mine, jt[k], s.jt[i]);
+      ct[g0 + p].jn[k] = jn[k][p];
+      ct[g0 + p].jt[k] = jt[k][p];
     }
   }
 }
 
+// One Chipmunk step of length scene.dt: see the module docstring of jax_sim.py. Steps 1-5 run
+// vector by vector (their working set fits in registers); the solver interleaves kSolve vectors.
+// `unit_mass`: every scene of the group has ball mass 1, so the products by the mass and by its
+// inverse (exactly 1) are left out; x * 1.0f == x, so the results are the same bits.
+template <int slots, bool unit_mass>
+inline void chipmunk_step(Group& s, const GroupScene& c, const Settings& cfg, const BlockList& present) {
+  VectorContacts ct[kPack];
+  bool any_live = false;
+  for (int g = 0; g < kPack; ++g) {
+    collide_vector<slots, unit_mass>(s, c, cfg, present, g, ct[g]);
+    for (int k = 0; k < slots; ++k) any_live = any_live || ct[g].live[k];
+  }
+  if (!any_live) return;
+  for (int g0 = 0; g0 < kPack; g0 += kSolve) solve_vectors<slots, unit_mass>(s, c, cfg, ct, g0);
+
+  // Write the slots' accumulated impulses back to their blocks.
+  for (int g = 0; g < kPack; ++g) {
+    const VectorContacts& q = ct[g];
+    for (uint32_t bits = q.touched; bits != 0; bits &= bits - 1) {
+      const int i = __builtin_ctz(bits);
+      for (int k = 0; k < slots; ++k) {
+        if (!q.live[k]) continue;
+        const hi mine = q.rank[i] == k;
+        s.jn[i].h[g] = hsel(mine, q.jn[k], s.jn[i].h[g]);
+        s.jt[i].h[g] = hsel(mine, q.jt[k], s.jt[i].h[g]);
+      }
+    }
+  }
+}
+
+// The arrays of a call (see the contract at the top); `state_*` is where a group's state is read
+// from: the inputs on the first pass, the results (already written) on the second.
+struct CallArrays {
+  Rows<const float> ball, jn, jt;
+  Rows<const int32_t> age, active;
+  Rows<const float> scene;
+  const float* radius;
+  Rows<const float> params;
+  const int32_t* budget;
+  const float* floor;
+  Rows<float> ball_out, jn_out, jt_out;
+  Rows<int32_t> age_out;
+  int32_t* frames_out;
+};
+
+inline vi same_bits(const vf& a, const vf& b) {
+  vi r;
+  for (int g = 0; g < kPack; ++g) r.h[g] = reinterpret_cast<const hi&>(a.h[g]) == reinterpret_cast<const hi&>(b.h[g]);
+  return r;
+}
+
+// Run frames [frame_begin, frame_end) of the group `map`. With `first_pass`, the state comes from
+// the inputs, frames_out is set and `at_rest` (per lane of the call) tells whether the ball's
+// first frame left its whole state unchanged (see RunFrames); else the state comes from the
+// results and frames_out is added to.
 template <int slots>
-void run_group(int64_t lane0, int64_t lanes, const Settings& cfg, Rows<const float> ball,
-               Rows<const float> jn, Rows<const float> jt, Rows<const int32_t> age,
-               Rows<const int32_t> active, Rows<const float> scene, const float* radius,
-               Rows<const float> params, const int32_t* budget, const float* floor,
-               Rows<float> ball_out, Rows<float> jn_out, Rows<float> jt_out, Rows<int32_t> age_out,
-               int32_t* frames_out) {
+void run_group(const LaneMap& map, int64_t frame_begin, int64_t frame_end, bool first_pass, const Settings& cfg,
+               const CallArrays& a, uint8_t* at_rest) {
   const int n = static_cast<int>(cfg.blocks);
+  const Rows<const float> ball{first_pass ? a.ball.data : a.ball_out.data, a.ball.lanes};
+  const Rows<const float> jn{first_pass ? a.jn.data : a.jn_out.data, a.jn.lanes};
+  const Rows<const float> jt{first_pass ? a.jt.data : a.jt_out.data, a.jt.lanes};
+  const Rows<const int32_t> age{first_pass ? a.age.data : a.age_out.data, a.age.lanes};
   Group s;
   GroupScene c;
   vf* ball_fields[9] = {&s.x, &s.y, &s.vx, &s.vy, &s.angle, &s.w, &s.bvx, &s.bvy, &s.bw};
-  for (int f = 0; f < 9; ++f) *ball_fields[f] = load<vf>(ball.row(f), lane0, lanes);
+  for (int f = 0; f < 9; ++f) *ball_fields[f] = load<vf>(ball.row(f), map);
   for (int i = 0; i < n; ++i) {
-    s.jn[i] = load<vf>(jn.row(i), lane0, lanes);
-    s.jt[i] = load<vf>(jt.row(i), lane0, lanes);
-    s.age[i] = load<vi>(age.row(i), lane0, lanes);
-    s.active[i] = load<vi>(active.row(i), lane0, lanes);
-    c.ax[i] = load<vf>(scene.row(0 * n + i), lane0, lanes);
-    c.ay[i] = load<vf>(scene.row(1 * n + i), lane0, lanes);
-    c.dx[i] = load<vf>(scene.row(2 * n + i), lane0, lanes);
-    c.dy[i] = load<vf>(scene.row(3 * n + i), lane0, lanes);
-    c.inv_length_sq[i] = load<vf>(scene.row(4 * n + i), lane0, lanes);
+    s.jn[i] = load<vf>(jn.row(i), map);
+    s.jt[i] = load<vf>(jt.row(i), map);
+    s.age[i] = load<vi>(age.row(i), map);
+    s.active[i] = load<vi>(a.active.row(i), map);
+    c.ax[i] = load<vf>(a.scene.row(0 * n + i), map);
+    c.ay[i] = load<vf>(a.scene.row(1 * n + i), map);
+    c.dx[i] = load<vf>(a.scene.row(2 * n + i), map);
+    c.dy[i] = load<vf>(a.scene.row(3 * n + i), map);
+    c.inv_length_sq[i] = load<vf>(a.scene.row(4 * n + i), map);
   }
-  c.radius = load<vf>(radius, lane0, lanes);
+  c.radius = load<vf>(a.radius, map);
   vf* param_fields[9] = {&c.dt, &c.gx, &c.gy, &c.friction, &c.elasticity, &c.mass, &c.block_radius, &c.slop,
                          &c.bias_coef};
-  for (int f = 0; f < 9; ++f) *param_fields[f] = load<vf>(params.row(f), lane0, lanes);
+  for (int f = 0; f < 9; ++f) *param_fields[f] = load<vf>(a.params.row(f), map);
   for (int l = 0; l < kWidth; ++l) c.bias_coef.set(l, 1.0f - std::pow(c.bias_coef.get(l), c.dt.get(l)));
   c.inv_mass = splat(1.0f) / c.mass;
   const vf inv_moment = splat(2.0f) * c.inv_mass / (c.radius * c.radius);
@@ -384,16 +507,26 @@ void run_group(int64_t lane0, int64_t lanes, const Settings& cfg, Rows<const flo
   }
   bool unit_mass = true;
   for (int l = 0; l < kWidth; ++l) unit_mass = unit_mass && c.mass.get(l) == 1.0f;
-  const vi frame_budget = load<vi>(budget, lane0, lanes);
-  const vf floor_y = load<vf>(floor, lane0, lanes);
+  const vi frame_budget = load<vi>(a.budget, map);
+  const vf floor_y = load<vf>(a.floor, map);
 
   vi frames_run = splati(0);
-  for (int64_t frame = 0; frame < cfg.max_frames; ++frame) {
+  for (int64_t frame = frame_begin; frame < frame_end; ++frame) {
     const vi running = (splati(static_cast<int32_t>(frame)) < frame_budget) & (s.y <= floor_y);
     // Step the group in place; a stopped scene gets its ball back (its contact cache keeps
     // the new values, as in the JAX kernel).
     vf before[9];
     for (int f = 0; f < 9; ++f) before[f] = *ball_fields[f];
+    const bool detect = first_pass && at_rest != nullptr && frame == frame_begin;
+    vf jn_before[kMaxBlocks], jt_before[kMaxBlocks];
+    vi touched_before[kMaxBlocks];
+    if (detect) {
+      for (int i = 0; i < n; ++i) {
+        jn_before[i] = s.jn[i];
+        jt_before[i] = s.jt[i];
+        touched_before[i] = s.age[i] == 0;
+      }
+    }
     for (int64_t sub = 0; sub < cfg.substeps; ++sub) {
       if (unit_mass) {
         chipmunk_step<slots, true>(s, c, cfg, present);
@@ -401,17 +534,93 @@ void run_group(int64_t lane0, int64_t lanes, const Settings& cfg, Rows<const flo
         chipmunk_step<slots, false>(s, c, cfg, present);
       }
     }
+    if (detect) {
+      vi rest = splati(-1);
+      for (int f = 0; f < 9; ++f) rest = rest & same_bits(*ball_fields[f], before[f]);
+      for (int i = 0; i < n; ++i) {
+        rest = rest & same_bits(s.jn[i], jn_before[i]) & same_bits(s.jt[i], jt_before[i]) &
+               ((s.age[i] == 0) == touched_before[i]);
+      }
+      for (int l = 0; l < map.count; ++l) at_rest[map.lane(l)] = rest.get(l) != 0;
+    }
     for (int f = 0; f < 9; ++f) *ball_fields[f] = select(running, *ball_fields[f], before[f]);
     frames_run = frames_run - running;
   }
 
-  for (int f = 0; f < 9; ++f) store<vf>(ball_out.row(f), lane0, lanes, *ball_fields[f]);
+  for (int f = 0; f < 9; ++f) store<vf>(a.ball_out.row(f), map, *ball_fields[f]);
   for (int i = 0; i < n; ++i) {
-    store<vf>(jn_out.row(i), lane0, lanes, s.jn[i]);
-    store<vf>(jt_out.row(i), lane0, lanes, s.jt[i]);
-    store<vi>(age_out.row(i), lane0, lanes, s.age[i]);
+    store<vf>(a.jn_out.row(i), map, s.jn[i]);
+    store<vf>(a.jt_out.row(i), map, s.jt[i]);
+    store<vi>(a.age_out.row(i), map, s.age[i]);
   }
-  store<vi>(frames_out, lane0, lanes, frames_run);
+  if (!first_pass) frames_run = frames_run + load<vi>(static_cast<const int32_t*>(a.frames_out), map);
+  store<vi>(a.frames_out, map, frames_run);
+}
+
+// Balls at rest. When one frame leaves a scene's whole state unchanged, bit for bit (the ball,
+// every block's cached impulses, and which blocks touch), every later frame of the call computes
+// the same operations on the same values, so it leaves the state unchanged too: what a step
+// computes depends on the floats and, through the contact cache (warm start, persistence), on
+// which blocks touched in the step before; blocks that do not touch only age. Elimination cannot
+// change during a call. (With substeps > 1 a block touched inside a frame but not at its end
+// carries an age that the test above does not see, so the shortcut is taken with one substep.)
+// So after the first frame, the scenes at rest are finished in closed form (the frames they
+// still run, and the capped ages of the blocks they do not touch), and the others are gathered
+// into dense groups for the remaining frames, ordered by how many blocks their ball touches: a
+// group of balls in flight skips the solver, one of balls on one block skips slot 1. The
+// results are the same bits as running every scene through every frame
+// (tests/test_native_kernel.py checks it).
+template <int slots>
+void run_call(const Settings& cfg, const CallArrays& a, int64_t lanes) {
+  if (cfg.max_frames < 2 || cfg.substeps != 1 || lanes == 0) {
+    for (int64_t lane0 = 0; lane0 < lanes; lane0 += kWidth) {
+      run_group<slots>(LaneMap{nullptr, lane0, std::min<int64_t>(kWidth, lanes - lane0)}, 0, cfg.max_frames, true,
+                       cfg, a, nullptr);
+    }
+    return;
+  }
+  thread_local std::vector<uint8_t> at_rest;
+  thread_local std::vector<int32_t> moving;
+  at_rest.assign(lanes, 0);
+  for (int64_t lane0 = 0; lane0 < lanes; lane0 += kWidth) {
+    run_group<slots>(LaneMap{nullptr, lane0, std::min<int64_t>(kWidth, lanes - lane0)}, 0, 1, true, cfg, a,
+                     at_rest.data());
+  }
+  moving.clear();
+  const int64_t later = cfg.max_frames - 1;
+  const int32_t never = static_cast<int32_t>(cfg.never_touched);
+  for (int64_t lane = 0; lane < lanes; ++lane) {
+    if (!at_rest[lane]) {
+      moving.push_back(static_cast<int32_t>(lane));
+      continue;
+    }
+    // At rest: the frames a scene still runs, and the ages of the blocks it does not touch.
+    if (a.ball_out.row(1)[lane] <= a.floor[lane]) {
+      const int64_t budget = std::min<int64_t>(a.budget[lane], cfg.max_frames);
+      a.frames_out[lane] += static_cast<int32_t>(std::max<int64_t>(0, budget - 1));
+    }
+    for (int64_t i = 0; i < cfg.blocks; ++i) {
+      int32_t& block_age = a.age_out.row(i)[lane];
+      if (block_age != 0) block_age = static_cast<int32_t>(std::min<int64_t>(block_age + later, never));
+    }
+  }
+  // Group the moving scenes by how many blocks their ball touches now: a group whose balls
+  // are all in flight skips the solver, one whose balls touch one block each skips slot 1.
+  thread_local std::vector<int32_t> by_contacts[3];
+  for (auto& bucket : by_contacts) bucket.clear();
+  for (const int32_t lane : moving) {
+    int touching = 0;
+    for (int64_t i = 0; i < cfg.blocks; ++i) touching += a.age_out.row(i)[lane] == 0;
+    by_contacts[std::min(touching, 2)].push_back(lane);
+  }
+  moving.clear();
+  for (const auto& bucket : by_contacts) moving.insert(moving.end(), bucket.begin(), bucket.end());
+  const int64_t count = static_cast<int64_t>(moving.size());
+  const int32_t* index = moving.data();
+  for (int64_t first = 0; first < count; first += kWidth) {
+    run_group<slots>(LaneMap{index, first, std::min<int64_t>(kWidth, count - first)}, 1, cfg.max_frames, false, cfg,
+                     a, nullptr);
+  }
 }
 
 ffi::Error RunFrames(ffi::Buffer<ffi::F32> ball, ffi::Buffer<ffi::F32> jn, ffi::Buffer<ffi::F32> jt,
@@ -433,14 +642,13 @@ ffi::Error RunFrames(ffi::Buffer<ffi::F32> ball, ffi::Buffer<ffi::F32> jn, ffi::
     return ffi::Error::InvalidArgument("vsfl_run_frames: inconsistent shapes");
   }
   const Settings cfg{max_frames, substeps, iterations, slots, persistence, never_touched, blocks};
-  auto* group = slots == 1 ? run_group<1> : slots == 2 ? run_group<2> : slots == 3 ? run_group<3> : run_group<4>;
-  for (int64_t lane0 = 0; lane0 < lanes; lane0 += kWidth) {
-    group(lane0, lanes, cfg, {ball.typed_data(), lanes}, {jn.typed_data(), lanes}, {jt.typed_data(), lanes},
-              {age.typed_data(), lanes}, {active.typed_data(), lanes}, {scene.typed_data(), lanes},
-              radius.typed_data(), {params.typed_data(), lanes}, budget.typed_data(), floor.typed_data(),
-              {ball_out->typed_data(), lanes}, {jn_out->typed_data(), lanes}, {jt_out->typed_data(), lanes},
-              {age_out->typed_data(), lanes}, frames_out->typed_data());
-  }
+  const CallArrays a{{ball.typed_data(), lanes}, {jn.typed_data(), lanes}, {jt.typed_data(), lanes},
+                     {age.typed_data(), lanes}, {active.typed_data(), lanes}, {scene.typed_data(), lanes},
+                     radius.typed_data(), {params.typed_data(), lanes}, budget.typed_data(), floor.typed_data(),
+                     {ball_out->typed_data(), lanes}, {jn_out->typed_data(), lanes}, {jt_out->typed_data(), lanes},
+                     {age_out->typed_data(), lanes}, frames_out->typed_data()};
+  auto* call = slots == 1 ? run_call<1> : slots == 2 ? run_call<2> : slots == 3 ? run_call<3> : run_call<4>;
+  call(cfg, a, lanes);
   return ffi::Error::Success();
 }
 
