@@ -137,36 +137,70 @@ struct Rows {
   T* row(int64_t r) const { return data + r * lanes; }
 };
 
-// The lanes of one group: kWidth consecutive lanes from `first`, or kWidth entries of a list of
-// lane indices from `first`; `count` of them are valid (a partial last group repeats its last
-// valid lane and stores only the valid ones).
+// The lanes of one group: which lane of the call each of its kWidth lanes is. `count` of them
+// are valid; a partial group repeats its last valid lane and stores only the valid ones.
 struct LaneMap {
-  const int32_t* index;  // nullptr: consecutive lanes
-  int64_t first, count;
-  int64_t lane(int l) const {
-    const int64_t j = first + std::min<int64_t>(l, count - 1);
-    return index ? index[j] : j;
+  alignas(64) int32_t lane[kWidth];
+  int64_t count;
+  bool contiguous;  // kWidth valid lanes, consecutive from lane[0]
+
+  static LaneMap consecutive(int64_t first, int64_t count) {
+    LaneMap map;
+    for (int l = 0; l < kWidth; ++l) map.lane[l] = static_cast<int32_t>(first + std::min<int64_t>(l, count - 1));
+    map.count = count;
+    map.contiguous = count == kWidth;
+    return map;
   }
-  bool contiguous() const { return index == nullptr && count == kWidth; }
+  static LaneMap listed(const int32_t* index, int64_t count) {
+    LaneMap map;
+    for (int l = 0; l < kWidth; ++l) map.lane[l] = index[std::min<int64_t>(l, count - 1)];
+    map.count = count;
+    map.contiguous = false;
+    return map;
+  }
 };
+
+// Element l of `v` := row[map.lane[l]], for vector `g` of a group (AVX-512: one gather).
+template <typename H, typename T>
+inline void gather_vector(H& v, const T* row, const LaneMap& map, int g) {
+#if defined(__AVX512F__)
+  static_assert(sizeof(H) == sizeof(__m512i) && sizeof(T) == 4, "16 lanes of 4 bytes per vector");
+  const __m512i index = _mm512_load_si512(map.lane + g * kNative);
+  const __m512i values = _mm512_i32gather_epi32(index, row, 4);
+  std::memcpy(&v, &values, sizeof(H));
+#else
+  for (int l = 0; l < kNative; ++l) v[l] = row[map.lane[g * kNative + l]];
+#endif
+}
 
 template <typename V, typename T>
 inline V load(const T* row, const LaneMap& map) {
   V v;
-  if (map.contiguous()) {
-    std::memcpy(&v, row + map.first, sizeof(V));
+  if (map.contiguous) {
+    std::memcpy(&v, row + map.lane[0], sizeof(V));
   } else {
-    for (int l = 0; l < kWidth; ++l) v.set(l, row[map.lane(l)]);
+    for (int g = 0; g < kPack; ++g) gather_vector(v.h[g], row, map, g);
   }
   return v;
 }
 
 template <typename V, typename T>
 inline void store(T* row, const LaneMap& map, V v) {
-  if (map.contiguous()) {
-    std::memcpy(row + map.first, &v, sizeof(V));
-  } else {
-    for (int l = 0; l < map.count; ++l) row[map.lane(l)] = v.get(l);
+  if (map.contiguous) {
+    std::memcpy(row + map.lane[0], &v, sizeof(V));
+    return;
+  }
+  for (int g = 0; g < kPack; ++g) {
+    const int64_t valid = std::min<int64_t>(kNative, map.count - g * kNative);
+    if (valid <= 0) break;
+#if defined(__AVX512F__)
+    const __mmask16 mask = valid == kNative ? 0xFFFF : static_cast<__mmask16>((1u << valid) - 1);
+    __m512i values;
+    std::memcpy(&values, &v.h[g], sizeof(values));
+    _mm512_mask_i32scatter_epi32(row, mask, _mm512_load_si512(map.lane + g * kNative), values, 4);
+#else
+    for (int l = 0; l < valid; ++l) row[map.lane[g * kNative + l]] = v.h[g][l];
+#endif
   }
 }
 
@@ -311,9 +345,12 @@ inline void collide_vector(Group& s, const GroupScene& c, const Settings& cfg, c
     const hf dist = hsqrt(slot_dsq[k]);
     const hi safe = dist > zero;
     const hf inv_dist = one / hsel(safe, dist, one);
-    const hf inv_seg = one / hsqrt(hmax(slot_sdx[k] * slot_sdx[k] + slot_sdy[k] * slot_sdy[k], hsplat(1e-12f)));
-    const hf nx = hsel(safe, slot_dx[k] * inv_dist, slot_sdy[k] * inv_seg);
-    const hf ny = hsel(safe, slot_dy[k] * inv_dist, -slot_sdx[k] * inv_seg);
+    hf nx = slot_dx[k] * inv_dist, ny = slot_dy[k] * inv_dist;
+    if (hany(~safe)) {  // a ball centre on the segment (or an unused lane): the segment's normal
+      const hf inv_seg = one / hsqrt(hmax(slot_sdx[k] * slot_sdx[k] + slot_sdy[k] * slot_sdy[k], hsplat(1e-12f)));
+      nx = hsel(safe, nx, slot_sdy[k] * inv_seg);
+      ny = hsel(safe, ny, -slot_sdx[k] * inv_seg);
+    }
     const hf separation = dist - min_dist;
     out.nx[k] = nx;
     out.ny[k] = ny;
@@ -491,7 +528,17 @@ void run_group(const LaneMap& map, int64_t frame_begin, int64_t frame_end, bool 
   vf* param_fields[9] = {&c.dt, &c.gx, &c.gy, &c.friction, &c.elasticity, &c.mass, &c.block_radius, &c.slop,
                          &c.bias_coef};
   for (int f = 0; f < 9; ++f) *param_fields[f] = load<vf>(a.params.row(f), map);
-  for (int l = 0; l < kWidth; ++l) c.bias_coef.set(l, 1.0f - std::pow(c.bias_coef.get(l), c.dt.get(l)));
+  // 1 - bias^dt, computed once per distinct (bias, dt) in the group (usually one pair).
+  float last_bias = std::nanf(""), last_dt = std::nanf(""), last_coef = 0.0f;
+  for (int l = 0; l < kWidth; ++l) {
+    const float bias = c.bias_coef.get(l), dt = c.dt.get(l);
+    if (!(bias == last_bias && dt == last_dt)) {
+      last_bias = bias;
+      last_dt = dt;
+      last_coef = 1.0f - std::pow(bias, dt);
+    }
+    c.bias_coef.set(l, last_coef);
+  }
   c.inv_mass = splat(1.0f) / c.mass;
   const vf inv_moment = splat(2.0f) * c.inv_mass / (c.radius * c.radius);
   c.tangent_mass = splat(1.0f) / (c.inv_mass + inv_moment * c.radius * c.radius);
@@ -541,7 +588,7 @@ void run_group(const LaneMap& map, int64_t frame_begin, int64_t frame_end, bool 
         rest = rest & same_bits(s.jn[i], jn_before[i]) & same_bits(s.jt[i], jt_before[i]) &
                ((s.age[i] == 0) == touched_before[i]);
       }
-      for (int l = 0; l < map.count; ++l) at_rest[map.lane(l)] = rest.get(l) != 0;
+      for (int l = 0; l < map.count; ++l) at_rest[map.lane[l]] = rest.get(l) != 0;
     }
     for (int f = 0; f < 9; ++f) *ball_fields[f] = select(running, *ball_fields[f], before[f]);
     frames_run = frames_run - running;
@@ -574,7 +621,7 @@ template <int slots>
 void run_call(const Settings& cfg, const CallArrays& a, int64_t lanes) {
   if (cfg.max_frames < 2 || cfg.substeps != 1 || lanes == 0) {
     for (int64_t lane0 = 0; lane0 < lanes; lane0 += kWidth) {
-      run_group<slots>(LaneMap{nullptr, lane0, std::min<int64_t>(kWidth, lanes - lane0)}, 0, cfg.max_frames, true,
+      run_group<slots>(LaneMap::consecutive(lane0, std::min<int64_t>(kWidth, lanes - lane0)), 0, cfg.max_frames, true,
                        cfg, a, nullptr);
     }
     return;
@@ -583,7 +630,7 @@ void run_call(const Settings& cfg, const CallArrays& a, int64_t lanes) {
   thread_local std::vector<int32_t> moving;
   at_rest.assign(lanes, 0);
   for (int64_t lane0 = 0; lane0 < lanes; lane0 += kWidth) {
-    run_group<slots>(LaneMap{nullptr, lane0, std::min<int64_t>(kWidth, lanes - lane0)}, 0, 1, true, cfg, a,
+    run_group<slots>(LaneMap::consecutive(lane0, std::min<int64_t>(kWidth, lanes - lane0)), 0, 1, true, cfg, a,
                      at_rest.data());
   }
   moving.clear();
@@ -618,7 +665,7 @@ void run_call(const Settings& cfg, const CallArrays& a, int64_t lanes) {
   const int64_t count = static_cast<int64_t>(moving.size());
   const int32_t* index = moving.data();
   for (int64_t first = 0; first < count; first += kWidth) {
-    run_group<slots>(LaneMap{index, first, std::min<int64_t>(kWidth, count - first)}, 1, cfg.max_frames, false, cfg,
+    run_group<slots>(LaneMap::listed(index + first, std::min<int64_t>(kWidth, count - first)), 1, cfg.max_frames, false, cfg,
                      a, nullptr);
   }
 }
