@@ -4,8 +4,9 @@ references measured in the same run.
 Measured, each as the median of `repeats` timed calls after a warm-up call (compile time is
 reported apart):
 
-* JAX physics: frames/s at several batch sizes (random eliminations at random frames, so
-  balls roll, collide and fall); batches split over all local devices with `jax.pmap`.
+* JAX physics: frames/s at several batch sizes, each call running `frames_per_call` frames
+  from the same start (random eliminations of the template's two eliminable blocks at t = 0,
+  so balls fall, roll and collide); batches split over all local devices with `jax.pmap`.
 * JAX env: policy decisions (agent steps) per second with uniformly random actions (drawn for
   the whole rollout at once) and auto-reset, a whole rollout of `decisions` steps per call.
 * The pymunk backend (`PymunkGame` frames, `PymunkEnv` decisions), one environment.
@@ -74,7 +75,7 @@ def bench_physics(batch: int, frames_per_call: int, repeats: int, seed: int = 0,
     levels = _template_batch(batch)
     rng = np.random.default_rng(seed)
     # Remove each eliminable block (the ramp 0, the stopper 1) with probability 1/2 at the start,
-    # and run the frames in calls; a removed stopper lets the ball roll down the ramp.
+    # every timed call runs from this start; a removed stopper lets the ball roll down the ramp.
     removed = rng.random((batch, 2)) < 0.5
 
     def init(level, rm):
@@ -95,13 +96,14 @@ def bench_physics(batch: int, frames_per_call: int, repeats: int, seed: int = 0,
     else:
         run = jax.jit(jax.vmap(advance))
     start = time.perf_counter()
-    states = jax.block_until_ready(run(states, levels))
+    jax.block_until_ready(run(states, levels))
     compile_s = time.perf_counter() - start
-    holder = {"s": states}
 
+    # Every call starts from the same moving balls: the native kernel finishes a ball at rest
+    # in closed form, so calls that continued from settled states would time that shortcut,
+    # not the physics (the env benchmark below includes it as an env would see it).
     def call():
-        holder["s"] = run(holder["s"], levels)
-        return holder["s"]
+        return run(states, levels)
 
     rate, _ = _median_rate(call, batch * frames_per_call, repeats)
     return Measurement(f"jax physics ({kernel})", batch, "frames", rate, rate / C.PHYSICS_FPS, compile_s)
