@@ -247,10 +247,11 @@ inline bool hany(hi mask) {
 #if defined(__AVX512F__)
   static_assert(sizeof(hi) == sizeof(__m512i), "one AVX-512 register per vector");
   return _mm512_test_epi32_mask(reinterpret_cast<__m512i>(mask), reinterpret_cast<__m512i>(mask)) != 0;
-#endif
+#else
   int32_t bits = 0;
   for (int l = 0; l < kNative; ++l) bits |= mask[l];
   return bits != 0;
+#endif
 }
 
 // What the narrow phase and pre-step of one vector hand to the solver and the write-back.
