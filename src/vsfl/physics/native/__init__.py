@@ -4,8 +4,9 @@
 
 - "xla": the pure-JAX kernel (any backend; the reference the native kernel is tested against);
 - "native": an XLA FFI custom call for the CPU, C++ with GCC vector extensions, that runs each
-  group of 64 scenes (four 16-float vectors, whose dependency chains overlap) through all its
-  frames with its state in registers and L1. It is 5-10x faster on the CPU.
+  group of scenes (four SIMD vectors, whose solver dependency chains overlap: 64 scenes with
+  AVX-512) through all its frames with its state in L1, and finishes balls at rest in closed
+  form (same bits). It is ~9x faster than the XLA kernel on the CPU (benchmarks/RESULTS.md).
 
 `jax_sim` picks "native" on the CPU when this module can build it (`available()`), else "xla";
 `PhysicsParams.kernel` or the environment variable `VSFL_PHYSICS_KERNEL` (auto, xla, native)

@@ -4,7 +4,8 @@
 // Why: XLA:CPU runs the JAX kernel as a sequence of fused loops that each stream the whole
 // batch through memory, frame after frame. Here each group of `kWidth` scenes runs ALL its
 // frames with its state in L1 before the next group starts, using GCC vector extensions: a
-// group is kPack vectors of kNative floats (AVX-512 registers when the CPU has them).
+// group is kPack vectors of kNative floats, one SIMD register each (64 scenes with AVX-512,
+// 32 with AVX2, 16 with SSE or NEON).
 // - The narrow phase and the pre-step run one vector at a time, so that their working set (the
 //   contact slots being filled) stays in registers; a block that no lane of a vector touches
 //   only ages.
@@ -46,7 +47,16 @@ namespace ffi = xla::ffi;
 
 namespace {
 
-constexpr int kNative = 16;  // floats per SIMD register with AVX-512 (GCC splits it without)
+// Floats per SIMD register of the target: with wider vectors GCC splits each operation, and the
+// solver's interleaved chains then need more registers than the CPU has (measured here, same
+// bits: built for AVX2, 8 lanes ran 38.8 M frames/s against 12.6 M with 16).
+#if defined(__AVX512F__)
+constexpr int kNative = 16;  // AVX-512
+#elif defined(__AVX__)
+constexpr int kNative = 8;  // AVX, AVX2
+#else
+constexpr int kNative = 4;  // SSE, NEON
+#endif
 constexpr int kPack = 4;     // registers per group: independent dependency chains to overlap
 constexpr int kWidth = kNative * kPack;  // scenes per group
 constexpr int kMaxBlocks = 16;
