@@ -1,10 +1,13 @@
 """The native CPU kernel (vsfl.physics.native) against the pure-JAX kernel it reimplements."""
 
+import platform
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vsfl import native_build
 from vsfl.game import env as E
 from vsfl.game.builtin import iphyre_fast_games, template
 from vsfl.game.level_arrays import stack
@@ -146,6 +149,44 @@ def test_balls_at_rest_are_finished_in_closed_form_with_the_same_bits(slots):
         assert _same_bits(chunked, stepped), f"call {call}: the states differ"
         np.testing.assert_array_equal(np.asarray(ran), ran_frames)
     assert rest_at_start > 0.2 * 40 * n  # the closed form was exercised, many times
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as info:
+            return set(next((line for line in info if line.startswith("flags")), "").split())
+    except OSError:
+        return set()
+
+
+@pytest.mark.skipif(platform.machine() != "x86_64", reason="x86-64 builds")
+@pytest.mark.parametrize("march", ["x86-64", "haswell"])
+def test_builds_for_narrower_vectors_give_the_same_bits(march, monkeypatch, tmp_path):
+    """The kernel built for SSE2 (4-float vectors) or AVX2 (8) runs its portable code paths
+    (no AVX-512 gathers or mask tests) and must give the bits of the build for this CPU."""
+    if march == "haswell" and not {"avx2", "fma", "bmi2"} <= _cpu_flags():
+        pytest.skip("this CPU cannot run an AVX2 build")
+    monkeypatch.setenv("VSFL_CACHE_DIR", str(tmp_path))
+    flags = tuple(f"-march={march}" if flag == "-march=native" else flag for flag in native.COMPILE_FLAGS)
+    name = f"vsfl_run_frames_{march.replace('-', '_')}"
+    native_build.build_and_register(native.SOURCE, flags, {name: native.HANDLER_SYMBOL}, native.NativeKernelError)
+    levels, state = scenes(30, seed=5)
+    params = jax_sim.PhysicsParams(kernel="native", contact_slots=3)
+    default, results = native.TARGET_NAME, {}
+    for target in (default, name):
+        monkeypatch.setattr(native, "TARGET_NAME", target)  # read when the call is traced
+
+        def frames(s, lv):
+            return jax_sim.run_frames(s, E.scene_of(lv), params, CHUNK, floor_y=600.0)
+
+        run = jax.jit(jax.vmap(frames))
+        assert (name in run.lower(state, levels).as_text()) == (target == name)  # the build meant
+        current, trajectory = state, []
+        for _ in range(20):
+            current, ran = run(current, levels)
+            trajectory.append((current, ran))
+        results[target] = trajectory
+    assert _same_bits(results[default], results[name])
 
 
 def test_unknown_kernel_names_are_refused(monkeypatch):
