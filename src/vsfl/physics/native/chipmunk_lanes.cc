@@ -394,7 +394,9 @@ inline void collide_vector(Group& s, const GroupScene& c, const Settings& cfg, c
   s.w.h[g] = w;
 }
 
-// Step 6 for vectors g0 .. g0 + kSolve - 1 of the group: their dependency chains interleave.
+// Step 6 for vectors g0 .. g0 + kSolve - 1 of the group: their dependency chains interleave
+// (measured with AVX-512, a 300-frame call: four at once 7% faster than two pairs, 1.3x faster
+// than one at a time).
 constexpr int kSolve = kPack;
 
 template <int slots, bool unit_mass>
