@@ -11,7 +11,7 @@
 //   only ages.
 // - The sequential-impulse solver is one long chain of dependent operations per vector; it
 //   interleaves the kPack = 4 vectors' independent chains to keep the vector units busy
-//   (measured: 2x over one vector). A slot that no lane of a vector uses is skipped: its
+//   (see solve_vectors). A slot that no lane of a vector uses is skipped: its
 //   impulses and its normal are exactly zero, so it would change nothing.
 // - Scenes whose ball is at rest are finished in closed form after one frame (see run_call).
 //
@@ -394,50 +394,47 @@ inline void collide_vector(Group& s, const GroupScene& c, const Settings& cfg, c
   s.w.h[g] = w;
 }
 
-// Step 6 for vectors g0 .. g0 + kSolve - 1 of the group: their dependency chains interleave
-// (measured with AVX-512, a 300-frame call: four at once 7% faster than two pairs, 1.3x faster
-// than one at a time).
-constexpr int kSolve = kPack;
-
+// Step 6 for the kPack vectors of the group, their dependency chains interleaved (measured with
+// AVX-512, a 300-frame call: all four at once 7% faster than two pairs, 1.3x faster than one
+// at a time).
 template <int slots, bool unit_mass>
-inline void solve_vectors(Group& s, const GroupScene& c, const Settings& cfg, VectorContacts* ct, int g0) {
+inline void solve_vectors(Group& s, const GroupScene& c, const Settings& cfg, VectorContacts* ct) {
   const hf zero = hsplat(0.0f);
-  hf vx[kSolve], vy[kSolve], w[kSolve], bvx[kSolve], bvy[kSolve];
-  hf jn[slots][kSolve], jt[slots][kSolve], jb[slots][kSolve];
-  for (int p = 0; p < kSolve; ++p) {
-    vx[p] = s.vx.h[g0 + p];
-    vy[p] = s.vy.h[g0 + p];
-    w[p] = s.w.h[g0 + p];
+  hf vx[kPack], vy[kPack], w[kPack], bvx[kPack], bvy[kPack];
+  hf jn[slots][kPack], jt[slots][kPack], jb[slots][kPack];
+  for (int p = 0; p < kPack; ++p) {
+    vx[p] = s.vx.h[p];
+    vy[p] = s.vy.h[p];
+    w[p] = s.w.h[p];
     bvx[p] = bvy[p] = zero;
     for (int k = 0; k < slots; ++k) {
-      jn[k][p] = ct[g0 + p].jn[k];
-      jt[k][p] = ct[g0 + p].jt[k];
+      jn[k][p] = ct[p].jn[k];
+      jt[k][p] = ct[p].jt[k];
       jb[k][p] = zero;
     }
   }
   for (int64_t it = 0; it < cfg.iterations; ++it) {
     for (int k = 0; k < slots; ++k) {
 #pragma GCC unroll 8
-      for (int p = 0; p < kSolve; ++p) {
-        const VectorContacts& q = ct[g0 + p];
+      for (int p = 0; p < kPack; ++p) {
+        const VectorContacts& q = ct[p];
         if (!q.live[k]) continue;
-        const int g = g0 + p;
-        const hf mass = c.mass.h[g], inv_mass = c.inv_mass.h[g];
+        const hf mass = c.mass.h[p], inv_mass = c.inv_mass.h[p];
         auto by_mass = [&mass](hf x) { return unit_mass ? x : x * mass; };
         auto by_inv_mass = [&inv_mass](hf x) { return unit_mass ? x : x * inv_mass; };
         const hf nx = q.nx[k], ny = q.ny[k];
         const hf v_n = vx[p] * nx + vy[p] * ny;
-        const hf v_t = vy[p] * nx - vx[p] * ny + c.radius.h[g] * w[p];
+        const hf v_t = vy[p] * nx - vx[p] * ny + c.radius.h[p] * w[p];
         const hf jn_new = hmax(jn[k][p] + by_mass(v_n - q.bounce[k]), zero);
-        const hf jt_max = c.friction.h[g] * jn_new;
-        const hf jt_new = hmin(hmax(jt[k][p] + v_t * c.tangent_mass.h[g], -jt_max), jt_max);
+        const hf jt_max = c.friction.h[p] * jn_new;
+        const hf jt_new = hmin(hmax(jt[k][p] + v_t * c.tangent_mass.h[p], -jt_max), jt_max);
         const hf djn = hsel(q.used[k], jn_new - jn[k][p], zero);
         const hf djt = hsel(q.used[k], jt_new - jt[k][p], zero);
         const hf jb_new = hmax(jb[k][p] + by_mass(q.bias[k] + bvx[p] * nx + bvy[p] * ny), zero);
         const hf djb = hsel(q.used[k], jb_new - jb[k][p], zero);
         vx[p] = vx[p] - by_inv_mass(nx * djn - ny * djt);
         vy[p] = vy[p] - by_inv_mass(ny * djn + nx * djt);
-        w[p] = w[p] - c.spin.h[g] * djt;
+        w[p] = w[p] - c.spin.h[p] * djt;
         bvx[p] = bvx[p] - by_inv_mass(nx * djb);
         bvy[p] = bvy[p] - by_inv_mass(ny * djb);
         jn[k][p] = jn[k][p] + djn;
@@ -446,21 +443,21 @@ inline void solve_vectors(Group& s, const GroupScene& c, const Settings& cfg, Ve
       }
     }
   }
-  for (int p = 0; p < kSolve; ++p) {
-    s.vx.h[g0 + p] = vx[p];
-    s.vy.h[g0 + p] = vy[p];
-    s.w.h[g0 + p] = w[p];
-    s.bvx.h[g0 + p] = bvx[p];
-    s.bvy.h[g0 + p] = bvy[p];
+  for (int p = 0; p < kPack; ++p) {
+    s.vx.h[p] = vx[p];
+    s.vy.h[p] = vy[p];
+    s.w.h[p] = w[p];
+    s.bvx.h[p] = bvx[p];
+    s.bvy.h[p] = bvy[p];
     for (int k = 0; k < slots; ++k) {
-      ct[g0 + p].jn[k] = jn[k][p];
-      ct[g0 + p].jt[k] = jt[k][p];
+      ct[p].jn[k] = jn[k][p];
+      ct[p].jt[k] = jt[k][p];
     }
   }
 }
 
 // One Chipmunk step of length scene.dt: see the module docstring of jax_sim.py. Steps 1-5 run
-// vector by vector (their working set fits in registers); the solver interleaves kSolve vectors.
+// vector by vector (their working set fits in registers); the solver interleaves the vectors.
 // `unit_mass`: every scene of the group has ball mass 1, so the products by the mass and by its
 // inverse (exactly 1) are left out; x * 1.0f == x, so the results are the same bits.
 template <int slots, bool unit_mass>
@@ -472,7 +469,7 @@ inline void chipmunk_step(Group& s, const GroupScene& c, const Settings& cfg, co
     for (int k = 0; k < slots; ++k) any_live = any_live || ct[g].live[k];
   }
   if (!any_live) return;
-  for (int g0 = 0; g0 < kPack; g0 += kSolve) solve_vectors<slots, unit_mass>(s, c, cfg, ct, g0);
+  solve_vectors<slots, unit_mass>(s, c, cfg, ct);
 
   // Write the slots' accumulated impulses back to their blocks.
   for (int g = 0; g < kPack; ++g) {
@@ -489,8 +486,7 @@ inline void chipmunk_step(Group& s, const GroupScene& c, const Settings& cfg, co
   }
 }
 
-// The arrays of a call (see the contract at the top); `state_*` is where a group's state is read
-// from: the inputs on the first pass, the results (already written) on the second.
+// The arrays of a call (see the contract at the top).
 struct CallArrays {
   Rows<const float> ball, jn, jt;
   Rows<const int32_t> age, active;
@@ -512,7 +508,7 @@ inline vi same_bits(const vf& a, const vf& b) {
 
 // Run frames [frame_begin, frame_end) of the group `map`. With `first_pass`, the state comes from
 // the inputs, frames_out is set and `at_rest` (per lane of the call) tells whether the ball's
-// first frame left its whole state unchanged (see RunFrames); else the state comes from the
+// first frame left its whole state unchanged (see run_call); else the state comes from the
 // results and frames_out is added to.
 template <int slots>
 void run_group(const LaneMap& map, int64_t frame_begin, int64_t frame_end, bool first_pass, const Settings& cfg,
@@ -632,29 +628,34 @@ void run_group(const LaneMap& map, int64_t frame_begin, int64_t frame_end, bool 
 // (tests/test_native_kernel.py checks it).
 template <int slots>
 void run_call(const Settings& cfg, const CallArrays& a, int64_t lanes) {
-  if (cfg.max_frames < 2 || cfg.substeps != 1 || lanes == 0) {
+  auto run_consecutive_groups = [&](int64_t frame_end, uint8_t* at_rest) {
     for (int64_t lane0 = 0; lane0 < lanes; lane0 += kWidth) {
-      run_group<slots>(LaneMap::consecutive(lane0, std::min<int64_t>(kWidth, lanes - lane0)), 0, cfg.max_frames, true,
-                       cfg, a, nullptr);
+      run_group<slots>(LaneMap::consecutive(lane0, std::min<int64_t>(kWidth, lanes - lane0)), 0, frame_end, true,
+                       cfg, a, at_rest);
     }
+  };
+  if (cfg.max_frames < 2 || cfg.substeps != 1 || lanes == 0) {
+    run_consecutive_groups(cfg.max_frames, nullptr);
     return;
   }
   thread_local std::vector<uint8_t> at_rest;
-  thread_local std::vector<int32_t> moving;
   at_rest.assign(lanes, 0);
-  for (int64_t lane0 = 0; lane0 < lanes; lane0 += kWidth) {
-    run_group<slots>(LaneMap::consecutive(lane0, std::min<int64_t>(kWidth, lanes - lane0)), 0, 1, true, cfg, a,
-                     at_rest.data());
-  }
-  moving.clear();
+  run_consecutive_groups(1, at_rest.data());
+
+  // At rest: the frames a scene still runs, and the ages of the blocks it does not touch.
+  // Moving: grouped by how many blocks their ball touches now, so that a group whose balls are
+  // all in flight skips the solver, and one whose balls touch one block each skips slot 1.
+  thread_local std::vector<int32_t> by_contacts[3], moving;
+  for (auto& bucket : by_contacts) bucket.clear();
   const int64_t later = cfg.max_frames - 1;
   const int32_t never = static_cast<int32_t>(cfg.never_touched);
   for (int64_t lane = 0; lane < lanes; ++lane) {
     if (!at_rest[lane]) {
-      moving.push_back(static_cast<int32_t>(lane));
+      int touching = 0;
+      for (int64_t i = 0; i < cfg.blocks; ++i) touching += a.age_out.row(i)[lane] == 0;
+      by_contacts[std::min(touching, 2)].push_back(static_cast<int32_t>(lane));
       continue;
     }
-    // At rest: the frames a scene still runs, and the ages of the blocks it does not touch.
     if (a.ball_out.row(1)[lane] <= a.floor[lane]) {
       const int64_t budget = std::min<int64_t>(a.budget[lane], cfg.max_frames);
       a.frames_out[lane] += static_cast<int32_t>(std::max<int64_t>(0, budget - 1));
@@ -663,15 +664,6 @@ void run_call(const Settings& cfg, const CallArrays& a, int64_t lanes) {
       int32_t& block_age = a.age_out.row(i)[lane];
       if (block_age != 0) block_age = static_cast<int32_t>(std::min<int64_t>(block_age + later, never));
     }
-  }
-  // Group the moving scenes by how many blocks their ball touches now: a group whose balls
-  // are all in flight skips the solver, one whose balls touch one block each skips slot 1.
-  thread_local std::vector<int32_t> by_contacts[3];
-  for (auto& bucket : by_contacts) bucket.clear();
-  for (const int32_t lane : moving) {
-    int touching = 0;
-    for (int64_t i = 0; i < cfg.blocks; ++i) touching += a.age_out.row(i)[lane] == 0;
-    by_contacts[std::min(touching, 2)].push_back(lane);
   }
   moving.clear();
   for (const auto& bucket : by_contacts) moving.insert(moving.end(), bucket.begin(), bucket.end());
