@@ -93,6 +93,66 @@ def test_tied_rows_share_the_max_pool_gradient():
     assert_grads_close(native_grads[:4], xla_grads[:4], tolerance=1e-4)
 
 
+def repeated_observations(count: int, seed: int, scenes: int = 5) -> np.ndarray:
+    """Observations as a rollout gives them: copies of a few scenes whose blocks (rows 1-11) and
+    click points repeat bit for bit, with some rows zeroed (eliminated blocks), a ball row (row
+    0) at one of a few positions, and -0.0 in a few rows (equal to 0.0, but not the same bits:
+    such rows are distinct rows, encoded alike)."""
+    rng = np.random.default_rng(seed)
+    base = np.asarray(random_observations(scenes, seed + 1, absent=0.2))
+    obs = base[rng.integers(0, scenes, count)].copy()
+    objects = obs[:, :MAX_OBJECTS * OBJECT_FEATURES].reshape(count, MAX_OBJECTS, OBJECT_FEATURES)
+    objects[:, 1:][rng.uniform(size=(count, MAX_OBJECTS - 1)) < 0.2] = 0.0
+    balls = rng.uniform(-1.0, 1.0, (7, OBJECT_FEATURES)).astype(np.float32)
+    objects[:, 0] = balls[rng.integers(0, len(balls), count)]
+    objects[:3, 5] = 0.0
+    objects[:3, 5, 2] = -0.0  # an absent row, as in the XLA form (-0.0 != 0 is false)
+    objects[3:6, 1, 4] = -0.0  # present rows that differ from rows 6-9 by the sign of a zero only
+    objects[6:9, 1, 4] = 0.0
+    return obs
+
+
+def test_repeated_rows_are_encoded_once_with_the_features_and_gradients_of_every_row():
+    obs = repeated_observations(900, 40)
+    weights = random_weights(41)
+    object_id, object_src, action_id, action_src, counts = (np.asarray(a) for a in native.distinct_rows(jnp.asarray(obs)))
+    # The distinct rows are the distinct present rows, bit for bit, numbered in order of first occurrence.
+    rows = obs[:, :MAX_OBJECTS * OBJECT_FEATURES].reshape(-1, OBJECT_FEATURES)
+    present = np.any(rows != 0.0, axis=1)
+    bits = rows.view(np.uint32)
+    _, first = np.unique(bits[present], axis=0, return_index=True)
+    assert counts[0] == len(first) < 60  # ~900 x 10 present rows
+    assert np.all(object_id.reshape(-1)[~present] == -1)
+    source_rows = obs.reshape(-1)[object_src[:counts[0], None] + np.arange(OBJECT_FEATURES)]
+    np.testing.assert_array_equal(source_rows.view(np.uint32)[object_id.reshape(-1)[present]], bits[present])
+    assert np.all(np.diff(object_src[:counts[0]]) > 0)  # first occurrences, in order
+    points = obs[:, MAX_OBJECTS * OBJECT_FEATURES:]
+    assert counts[1] == len(np.unique(points.view(np.uint32), axis=0)) <= 5
+    np.testing.assert_array_equal(points[action_src[action_id]].view(np.uint32), points.view(np.uint32))
+
+    obs = jnp.asarray(obs)
+    np.testing.assert_allclose(native.encode(weights, obs), xla_features(weights, obs), rtol=0, atol=2e-5)
+    cotangent = jnp.asarray(np.random.default_rng(42).normal(size=(900, native.FEATURES)).astype(np.float32))
+    native_grads = jax.grad(lambda w: jnp.sum(native.encode(w, obs) * cotangent))(weights)
+    xla_grads = jax.grad(lambda w: jnp.sum(xla_features(w, obs) * cotangent))(weights)
+    assert_grads_close(native_grads, xla_grads)
+
+
+def test_the_encoder_refuses_distinct_rows_out_of_range():
+    """Residuals that did not come from `distinct_rows` for these observations are an error, not
+    an out-of-bounds read."""
+    obs = jnp.asarray(repeated_observations(40, 43))
+    weights = random_weights(44)
+    rows = list(native.distinct_rows(obs))
+    bad_id = rows[0].at[3, 2].set(rows[4][0])  # one past the last distinct row
+    with pytest.raises(Exception, match="distinct-row id out of range"):
+        jax.block_until_ready(native._call_encode(False, obs, weights, (bad_id, *rows[1:])))
+    bad_counts = rows[4].at[1].set(41)
+    with pytest.raises(Exception, match="distinct-row counts out of range"):
+        jax.block_until_ready(native._call_encode_bwd(False, obs, weights, (*rows[:4], bad_counts),
+                                                      jnp.zeros((40, native.FEATURES))))
+
+
 def test_vmap_over_seeds_equals_separate_calls():
     stacked = jax.tree.map(lambda *w: jnp.stack(w), random_weights(8), random_weights(9), random_weights(10))
     obs = jnp.stack([random_observations(200, s) for s in (11, 12, 13)])

@@ -7,10 +7,13 @@ encoder 2 -> 8 -> 16 over the 7 action rows, in slot order) two ways:
 - "xla": jnp operations (any backend, any encoder widths; the reference this kernel is tested
   against);
 - "native": XLA FFI custom calls for the CPU, forward and backward (`encode` has a custom VJP),
-  that encode blocks of 16 samples with one sample per vector lane (every product a full-width
-  multiply-add, the pool over rows lane-wise), skip the object rows no sample of a block has, and
-  run on XLA's intra-op thread pool. The update's gradient step is ~1.3x faster with it on the
-  2-core machine.
+  that apply the encoders once per distinct object row and once per distinct 7-point action tuple
+  of the batch (`distinct_rows`: blocks are static, so a minibatch of 4,096 rollout samples holds
+  ~30,000 present object rows but only ~450 distinct ones on the template, ~3,100 under DR), on
+  blocks of 16 distinct rows with one row per vector lane, pool each sample's features from the
+  rows' encodings, and run on XLA's intra-op thread pool. The same function as encoding every
+  row; the update's gradient step is ~1.3x faster with the per-row kernel than with XLA, and
+  ~1.1x faster again with the distinct rows (benchmarks/RESULTS.md).
 
 For training, `dense_grads` computes a dense layer's weight gradients (x^T g and the column sums
 of g) in one call, ~1.5x faster than XLA:CPU's x^T g over a minibatch of 4,096 samples
@@ -42,11 +45,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from vsfl import native_build
-from vsfl.constants import NUM_ACTIONS, OBJECT_FEATURES, OBSERVATION_SIZE
+from vsfl.constants import MAX_OBJECTS, NUM_ACTIONS, OBJECT_FEATURES, OBSERVATION_SIZE
 from vsfl.native_build import NativeBuildError
 
 SOURCE = Path(__file__).with_name("towers.cc")
-TARGETS = {"vsfl_encode": "VsflEncode", "vsfl_encode_bwd": "VsflEncodeBwd",
+TARGETS = {"vsfl_distinct_rows": "VsflDistinctRows", "vsfl_encode": "VsflEncode", "vsfl_encode_bwd": "VsflEncodeBwd",
            "vsfl_tower_forward": "VsflTowerForward", "vsfl_dense_grads": "VsflDenseGrads",
            "vsfl_tanh_dense_bwd": "VsflTanhDenseBwd"}
 COMPILE_FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno")
@@ -84,30 +87,46 @@ def _weight_shapes() -> tuple:
     return tuple(jax.ShapeDtypeStruct(shape, jnp.float32) for shape in shapes)
 
 
-def _call_encode(relu: bool, obs, weights):
+def distinct_rows(obs: jnp.ndarray) -> tuple:
+    """The distinct-row residuals of observations [..., B, 122] (towers.cc, "Distinct rows"):
+    (object_id [..., B, 12], object_src [..., B * 12], action_id [..., B], action_src [..., B],
+    counts [..., 2]), int32. A pure function of obs: the actor's and the critic's encoders call it
+    on the same minibatch, and XLA computes it once."""
+    require()
+    samples = obs.shape[-2]
+    lead = obs.shape[:-2]
+    ids = lambda *shape: jax.ShapeDtypeStruct(lead + shape, jnp.int32)
+    call = jax.ffi.ffi_call("vsfl_distinct_rows", (ids(samples, MAX_OBJECTS), ids(samples * MAX_OBJECTS),
+                                                   ids(samples), ids(samples), ids(2)),
+                            vmap_method="broadcast_all")
+    return tuple(call(jax.lax.stop_gradient(obs)))
+
+
+def _call_encode(relu: bool, obs, weights, rows):
     samples = obs.shape[0]
     call = jax.ffi.ffi_call("vsfl_encode", jax.ShapeDtypeStruct((samples, FEATURES), jnp.float32),
                             vmap_method="broadcast_all")
-    return call(obs, *weights, relu=np.int64(relu))
+    return call(obs, *weights, *rows, relu=np.int64(relu))
 
 
-def _call_encode_bwd(relu: bool, obs, weights, d_features):
+def _call_encode_bwd(relu: bool, obs, weights, rows, d_features):
     call = jax.ffi.ffi_call("vsfl_encode_bwd", _weight_shapes(), vmap_method="broadcast_all")
-    return call(obs, *weights, d_features, relu=np.int64(relu))
+    return call(obs, *weights, *rows, d_features, relu=np.int64(relu))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
 def _encode_samples(relu: bool, obs, *weights):
-    return _call_encode(relu, obs, weights)
+    return _call_encode(relu, obs, weights, distinct_rows(obs))
 
 
 def _encode_samples_fwd(relu: bool, obs, *weights):
-    return _call_encode(relu, obs, weights), (obs, weights)
+    rows = distinct_rows(obs)
+    return _call_encode(relu, obs, weights, rows), (obs, weights, rows)
 
 
 def _encode_samples_bwd(relu: bool, residuals, d_features):
-    obs, weights = residuals
-    grads = _call_encode_bwd(relu, obs, weights, d_features)
+    obs, weights, rows = residuals
+    grads = _call_encode_bwd(relu, obs, weights, rows, d_features)
     return (jnp.zeros_like(obs), *grads)
 
 

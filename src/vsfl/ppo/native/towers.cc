@@ -12,13 +12,15 @@
 //
 // Targets (every buffer float32, row-major; G = the leading "group" dims of the weights, one set
 // of weights per group, e.g. one per seed under jax.vmap; B = samples per group):
+//   vsfl_distinct_rows (obs [G.., B, 122]) -> the distinct-row residuals of each group's samples
+//                     (object_id, object_src, action_id, action_src, counts; see "Distinct rows")
 //   vsfl_encode      (obs [G.., B, 122], w1 [G.., 9, 32], b1 [G.., 32], w2 [G.., 32, 16],
-//                     b2 [G.., 16], a1 [G.., 2, 8], c1 [G.., 8], a2 [G.., 8, 16], c2 [G.., 16])
-//                     -> features [G.., B, 144]
-//   vsfl_encode_bwd  (obs, the 8 weights, d features [G.., B, 144])
+//                     b2 [G.., 16], a1 [G.., 2, 8], c1 [G.., 8], a2 [G.., 8, 16], c2 [G.., 16],
+//                     the 5 distinct-row residuals of obs) -> features [G.., B, 144]
+//   vsfl_encode_bwd  (obs, the 8 weights, the 5 residuals, d features [G.., B, 144])
 //                     -> the gradients of w1, b1, w2, b2, a1, c1, a2, c2 (shapes as the weights);
-//                     the activations are recomputed in blocks of samples (nothing is stored
-//                     between the forward and the backward call)
+//                     the activations are recomputed (nothing else is stored between the
+//                     forward and the backward call)
 //   vsfl_tower_forward (obs, the 8 weights, mlp_0 kernel [G.., 144, h0], bias [G.., h0],
 //                     mlp_1 kernel [G.., h0, h1], bias, head kernel [G.., h1, outputs], bias)
 //                     -> outputs [G.., B, outputs]: the activation after each hidden layer, a
@@ -31,9 +33,11 @@
 // The observation gets no gradient (it is data). Ties in the max pool share the gradient
 // equally among the tied rows, as jnp.max does.
 //
-// The encoders run on blocks of kLanes = 16 samples with one sample per vector lane (see "Lane
-// blocks" below). Work is cut into chunks of kChunk samples of one group, run on XLA's intra-op
-// thread pool.
+// For training, the encoders run once per distinct object row and distinct action tuple of a
+// minibatch (see "Distinct rows"), on lane blocks of 16 distinct rows; for acting (the whole
+// tower), on blocks of kLanes = 16 samples with one sample per vector lane (see "Lane blocks").
+// Work is cut into chunks of samples or distinct rows of one group, run on XLA's intra-op thread
+// pool.
 // Weight gradients are summed per chunk and the chunks are added in a fixed order, so results do
 // not depend on the number of threads or on scheduling: the kernel is deterministic.
 //
@@ -274,87 +278,72 @@ void LoadLanes(const float* obs, int n, LaneInput& in) {
   }
 }
 
-// The activations of one block that the backward pass needs.
-struct LaneActivations {
-  v16 h[kRows][kH1];   // object encoder hidden activations
-  v16 z[kRows][kE];    // object encoder outputs
-  v16 mx[kE];          // their max over the present rows
-  v16 u[kSlots][kHA];  // action encoder hidden activations
-  v16 za[kSlots][kEA]; // action encoder outputs
-};
-
-// feat[0..144): the block's encoder features (column-wise); with acts, the activations too.
+// One block of 16 object rows, one row per lane (x[k]: feature k of every row): the hidden
+// activations h[0..32) and the encodings z[0..16) of the object encoder.
 template <bool kRelu>
-void ForwardLanes(const Weights& w, const LaneInput& in, v16* feat, LaneActivations* acts) {
+inline void ObjectRowLanes(const Weights& w, const v16* x, v16* h, v16* z) {
   const float *W1 = w.W1(), *B1 = w.B1(), *W2 = w.W2(), *B2 = w.B2();
+  for (int half = 0; half < 2; ++half) {
+    v16 acc[16];
+    for (int j = 0; j < 16; ++j) acc[j] = Splat<v16>(B1[16 * half + j]);
+    for (int k = 0; k < kFeatures; ++k) {
+      const v16 xk = x[k];
+      for (int j = 0; j < 16; ++j) acc[j] += xk * W1[k * kH1 + 16 * half + j];
+    }
+    for (int j = 0; j < 16; ++j) h[16 * half + j] = Activate<kRelu>(acc[j]);
+  }
+  for (int u = 0; u < kE; ++u) z[u] = Splat<v16>(B2[u]);
+  for (int j = 0; j < kH1; ++j) {
+    const v16 hj = h[j];
+    for (int u = 0; u < kE; ++u) z[u] += hj * W2[j * kE + u];
+  }
+  for (int u = 0; u < kE; ++u) z[u] = Activate<kRelu>(z[u]);
+}
+
+// One block of 16 action-row tuples (the 7 click points of a scene), one tuple per lane
+// (pts[2a], pts[2a + 1]: point a of every tuple): the hidden activations u[a][0..8) (when u is
+// not null) and the encodings za[a * 16 + v] of the action encoder, slot by slot.
+template <bool kRelu>
+inline void ActionLanes(const Weights& w, const v16* pts, v16 (*u)[kHA], v16* za) {
   const float *A1 = w.A1(), *C1 = w.C1(), *A2 = w.A2(), *C2 = w.C2();
+  for (int a = 0; a < kSlots; ++a) {
+    const v16 p0 = pts[2 * a], p1 = pts[2 * a + 1];
+    v16 u_local[kHA];
+    v16* uu = u ? u[a] : u_local;
+    for (int j = 0; j < kHA; ++j) uu[j] = Activate<kRelu>(C1[j] + p0 * A1[j] + p1 * A1[kHA + j]);
+    v16* z = za + a * kEA;
+    for (int v = 0; v < kEA; ++v) z[v] = Splat<v16>(C2[v]);
+    for (int j = 0; j < kHA; ++j) {
+      const v16 uj = uu[j];
+      for (int v = 0; v < kEA; ++v) z[v] += uj * A2[j * kEA + v];
+    }
+    for (int v = 0; v < kEA; ++v) z[v] = Activate<kRelu>(z[v]);
+  }
+}
+
+// feat[0..144): the encoder features of a block of 16 samples, one sample per lane (column-wise).
+template <bool kRelu>
+void ForwardLanes(const Weights& w, const LaneInput& in, v16* feat) {
   v16 sum[kE], mx[kE];
   for (int u = 0; u < kE; ++u) {
     sum[u] = v16{};
     mx[u] = Splat<v16>(-std::numeric_limits<float>::infinity());
   }
-  v16 h_local[kH1], z[kE];
+  v16 h[kH1], z[kE];
   for (int r = 0; r < kRows; ++r) {
     if (!in.row_any[r]) continue;
-    const v16* x = in.x + r * kFeatures;
-    v16* h = acts ? acts->h[r] : h_local;
-    for (int half = 0; half < 2; ++half) {
-      v16 acc[16];
-      for (int j = 0; j < 16; ++j) acc[j] = Splat<v16>(B1[16 * half + j]);
-      for (int k = 0; k < kFeatures; ++k) {
-        const v16 xk = x[k];
-        for (int j = 0; j < 16; ++j) acc[j] += xk * W1[k * kH1 + 16 * half + j];
-      }
-      for (int j = 0; j < 16; ++j) h[16 * half + j] = Activate<kRelu>(acc[j]);
-    }
-    for (int u = 0; u < kE; ++u) z[u] = Splat<v16>(B2[u]);
-    for (int j = 0; j < kH1; ++j) {
-      const v16 hj = h[j];
-      for (int u = 0; u < kE; ++u) z[u] += hj * W2[j * kE + u];
-    }
+    ObjectRowLanes<kRelu>(w, in.x + r * kFeatures, h, z);
     const v16i p = in.present[r];
     for (int u = 0; u < kE; ++u) {
-      z[u] = Activate<kRelu>(z[u]);
       sum[u] += p ? z[u] : v16{};
       mx[u] = p ? Max(mx[u], z[u]) : mx[u];
-      if (acts) acts->z[r][u] = z[u];
     }
   }
   for (int u = 0; u < kE; ++u) {
-    mx[u] = in.has_rows ? mx[u] : v16{};
     feat[u] = sum[u];
-    feat[kE + u] = mx[u];
-    if (acts) acts->mx[u] = mx[u];
+    feat[kE + u] = in.has_rows ? mx[u] : v16{};
   }
-  for (int a = 0; a < kSlots; ++a) {
-    const v16 p0 = in.x[kActionsAt + 2 * a], p1 = in.x[kActionsAt + 2 * a + 1];
-    v16 u_local[kHA];
-    v16* uu = acts ? acts->u[a] : u_local;
-    for (int j = 0; j < kHA; ++j) uu[j] = Activate<kRelu>(C1[j] + p0 * A1[j] + p1 * A1[kHA + j]);
-    v16* za = feat + 2 * kE + a * kEA;
-    for (int v = 0; v < kEA; ++v) za[v] = Splat<v16>(C2[v]);
-    for (int j = 0; j < kHA; ++j) {
-      const v16 uj = uu[j];
-      for (int v = 0; v < kEA; ++v) za[v] += uj * A2[j * kEA + v];
-    }
-    for (int v = 0; v < kEA; ++v) {
-      za[v] = Activate<kRelu>(za[v]);
-      if (acts) acts->za[a][v] = za[v];
-    }
-  }
-}
-
-// Encoder features of samples [s0, s1) of one group, written row-major to feat.
-template <bool kRelu>
-void ForwardChunk(const Weights& w, const float* obs, float* feat, int64_t s0, int64_t s1) {
-  LaneInput in;
-  v16 f[kFeat];
-  for (int64_t b0 = s0; b0 < s1; b0 += kLanes) {
-    const int n = static_cast<int>(std::min<int64_t>(kLanes, s1 - b0));
-    LoadLanes(obs + b0 * kObs, n, in);
-    ForwardLanes<kRelu>(w, in, f, nullptr);
-    StoreTransposed(f, kFeat, n, kFeat, feat + b0 * kFeat);
-  }
+  ActionLanes<kRelu>(w, in.x + kActionsAt, nullptr, feat + 2 * kE);
 }
 
 // Weight gradients summed over some samples, in the vector layout of Weights.
@@ -450,95 +439,6 @@ inline void OuterTile(v16* acc, int ld, const v16* p, int sp, int a0, const v16*
   }
   for (int a = 0; a < A; ++a)
     for (int b = 0; b < B; ++b) acc[a * ld + b] = t[a][b];
-}
-
-// Backward over samples [s0, s1) of one group, adding the weight gradients to g: per block, the
-// activations are recomputed (cheaper than storing them in the forward call and reading them
-// back), the output and hidden gradients computed lane-wise, and the weight gradients added to
-// per-lane accumulators in register tiles; the lanes are summed once per chunk.
-template <bool kRelu>
-void BackwardChunk(const Weights& w, const float* obs, const float* dfeat, int64_t s0, int64_t s1, Grads& g) {
-  const float *W2 = w.W2(), *A2 = w.A2();
-  const v16 one = Splat<v16>(1.0f), zero = {};
-  LaneInput in;
-  LaneActivations act;
-  v16 feat[kFeat], df[kFeat];
-  v16 dz[kRows][kE], dh[kRows][kH1];
-  v16 dza[kSlots][kEA], dua[kSlots][kHA];
-  auto lg = std::make_unique<LaneGrads>();
-  std::memset(lg.get(), 0, sizeof(LaneGrads));
-  for (int64_t b0 = s0; b0 < s1; b0 += kLanes) {
-    const int n = static_cast<int>(std::min<int64_t>(kLanes, s1 - b0));
-    LoadLanes(obs + b0 * kObs, n, in);
-    ForwardLanes<kRelu>(w, in, feat, &act);
-    LoadTransposed(dfeat + b0 * kFeat, n, kFeat, kFeat, df, kFeat);
-
-    // Object rows: the max pool's gradient is shared equally among tied rows.
-    v16 dmax[kE];
-    for (int u = 0; u < kE; ++u) {
-      v16 ties = {};
-      for (int r = 0; r < kRows; ++r)
-        if (in.row_any[r]) ties += (in.present[r] & (act.z[r][u] == act.mx[u])) ? one : zero;
-      dmax[u] = df[kE + u] / (ties > zero ? ties : one);
-    }
-    int rows[kRows], count = 0;
-    for (int r = 0; r < kRows; ++r) {
-      if (!in.row_any[r]) continue;
-      rows[count++] = r;
-      const v16i p = in.present[r];
-      for (int u = 0; u < kE; ++u) {
-        const v16 z = act.z[r][u];
-        const v16 d = (df[u] + (z == act.mx[u] ? dmax[u] : zero)) * Slope<kRelu>(z);
-        dz[r][u] = p ? d : zero;
-      }
-      for (int half = 0; half < 2; ++half) {
-        v16 acc[16] = {};
-        for (int u = 0; u < kE; ++u) {
-          const v16 d = dz[r][u];
-          for (int j = 0; j < 16; ++j) acc[j] += d * W2[(16 * half + j) * kE + u];
-        }
-        for (int j = 0; j < 16; ++j) dh[r][16 * half + j] = acc[j] * Slope<kRelu>(act.h[r][16 * half + j]);
-      }
-    }
-    // W2 [j][u] += h[j] dz[u];  W1 [k][j] += x[k] dh[j];  biases.
-    for (int j0 = 0; j0 < kH1; j0 += 4)
-      for (int u0 = 0; u0 < kE; u0 += 4)
-        OuterTile<4, 4>(&lg->w2[j0][u0], kE, &act.h[0][0], kH1, j0, &dz[0][0], kE, u0, rows, count);
-    for (int k0 = 0; k0 < kFeatures; k0 += 3)
-      for (int j0 = 0; j0 < kH1; j0 += 4)
-        OuterTile<3, 4>(&lg->w1[k0][j0], kH1, in.x, kFeatures, k0, &dh[0][0], kH1, j0, rows, count);
-    for (int i = 0; i < count; ++i) {
-      const int r = rows[i];
-      for (int j = 0; j < kH1; ++j) lg->b1[j] += dh[r][j];
-      for (int u = 0; u < kE; ++u) lg->b2[u] += dz[r][u];
-    }
-
-    // Action rows.
-    for (int a = 0; a < kSlots; ++a) {
-      for (int v = 0; v < kEA; ++v) dza[a][v] = df[2 * kE + a * kEA + v] * Slope<kRelu>(act.za[a][v]);
-      for (int j = 0; j < kHA; ++j) {
-        v16 acc = {};
-        for (int v = 0; v < kEA; ++v) acc += dza[a][v] * A2[j * kEA + v];
-        dua[a][j] = acc * Slope<kRelu>(act.u[a][j]);
-      }
-    }
-    static constexpr int kAllSlots[kSlots] = {0, 1, 2, 3, 4, 5, 6};
-    for (int j0 = 0; j0 < kHA; j0 += 4)
-      for (int v0 = 0; v0 < kEA; v0 += 4)
-        OuterTile<4, 4>(&lg->a2[j0][v0], kEA, &act.u[0][0], kHA, j0, &dza[0][0], kEA, v0, kAllSlots, kSlots);
-    for (int a = 0; a < kSlots; ++a) {
-      const v16 p0 = in.x[kActionsAt + 2 * a], p1 = in.x[kActionsAt + 2 * a + 1];
-      for (int j = 0; j < kHA; ++j) {
-        lg->a1[0][j] += p0 * dua[a][j];
-        lg->a1[1][j] += p1 * dua[a][j];
-        lg->c1[j] += dua[a][j];
-      }
-      for (int v = 0; v < kEA; ++v) lg->c2[v] += dza[a][v];
-    }
-  }
-  Grads chunk;
-  FoldLanes(*lg, chunk);
-  g.Add(chunk);
 }
 
 void WriteGrads(const Grads& g, float* w1, float* b1, float* w2, float* b2, float* a1, float* c1, float* a2,
@@ -643,35 +543,488 @@ ffi::Error ReadEncoders(ffi::Buffer<ffi::F32>& obs, ffi::Buffer<ffi::F32>& w1, f
   return ffi::Error::Success();
 }
 
+// ---------------------------------------------------------------------------------------------
+// Distinct rows (training: vsfl_encode, vsfl_encode_bwd). Blocks are static and eliminated
+// blocks are zero rows, so the object rows of a minibatch repeat: every sample of an episode
+// has the rows of its level's blocks, and balls at rest repeat their rows too. Measured on
+// 4,096-sample minibatches of Table C.1 rollouts, 30,000 present object rows hold ~450 distinct
+// ones on the template and ~3,100 with a fresh random level per episode (DR); the 28,672 action
+// rows, 3 and ~350 distinct 7-point tuples. So the encoders are applied once per distinct object
+// row and once per distinct action tuple (rows compared bit for bit), in lane blocks of 16
+// distinct rows; each sample's features are then pooled from the rows' encodings, and in the
+// backward pass each distinct row's output gradient is the sum over the rows equal to it. The
+// function is the same as encoding every row (the forward features are the same bits as the
+// per-sample lane blocks', checked on rollout and random batches when this was written); the
+// weight gradients differ only in the order of float sums. With no repeated rows at all, this
+// costs the lookups (~0.3 ms per 4,096 samples) on top of the per-row work.
+//
+// vsfl_distinct_rows finds them once per minibatch (the actor's and the critic's encoders share
+// the call) and returns, per group, the "distinct-row residuals" that vsfl_encode and
+// vsfl_encode_bwd read:
+//   object_id  int32 [B, 12]  the distinct-row id of each object row, -1 where the row is absent
+//   object_src int32 [B * 12] for id u < counts[0], the offset in floats into the group's
+//                             observations of the row's first occurrence (sample * 122 + 9 row)
+//   action_id  int32 [B]      the distinct-tuple id of each sample's 7 action rows
+//   action_src int32 [B]      for id t < counts[1], the sample of the tuple's first occurrence
+//   counts     int32 [2]      distinct object rows, distinct action tuples
+// Ids are given in order of first occurrence (samples in order, rows in order), so they, and
+// every result, are deterministic.
+
+constexpr int64_t kDistinctChunk = 128;  // distinct rows (or tuples) per work item
+constexpr int kActionFloats = 2 * kSlots;
+
+inline uint64_t Bits64(const float* p) {
+  uint64_t v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+
+inline uint64_t Bits32(const float* p) {
+  uint32_t v;
+  std::memcpy(&v, p, sizeof(v));
+  return v;
+}
+
+inline uint64_t FinishHash(uint64_t h) {
+  h ^= h >> 31;
+  h *= 0xD6E8FEB86659FD93ULL;
+  return h ^ (h >> 32);
+}
+
+// Hashes of an object row's 9 floats and of a sample's 14 action floats (their bits).
+inline uint64_t ObjectRowHash(const float* r) {
+  return FinishHash(Bits64(r) * 0x9E3779B97F4A7C15ULL + Bits64(r + 2) * 0xC2B2AE3D27D4EB4FULL +
+                    Bits64(r + 4) * 0x165667B19E3779F9ULL + Bits64(r + 6) * 0x85EBCA77C2B2AE63ULL +
+                    Bits32(r + 8) * 0x27D4EB2F165667C5ULL);
+}
+
+inline uint64_t ActionTupleHash(const float* p) {
+  static constexpr uint64_t kMultipliers[kSlots] = {0x9E3779B97F4A7C15ULL, 0xC2B2AE3D27D4EB4FULL,
+                                                    0x165667B19E3779F9ULL, 0x85EBCA77C2B2AE63ULL,
+                                                    0x27D4EB2F165667C5ULL, 0xFF51AFD7ED558CCDULL,
+                                                    0xC4CEB9FE1A85EC53ULL};
+  uint64_t h = 0;
+  for (int a = 0; a < kSlots; ++a) h += Bits64(p + 2 * a) * kMultipliers[a];
+  return FinishHash(h);
+}
+
+// An object row is present when one of its floats is not zero (as `x != 0` of the XLA form).
+inline bool RowPresent(const float* r) {
+  uint32_t bits = 0;
+  for (int k = 0; k < kFeatures; ++k) bits |= static_cast<uint32_t>(Bits32(r + k)) & 0x7FFFFFFFu;
+  return bits != 0;
+}
+
+// Dense ids 0, 1, ... of distinct keys of kWords floats (compared bit for bit), in order of first
+// occurrence: an open-addressing table of ids that doubles at half load, with the keys and their
+// hashes stored compactly by id, so that a lookup touches a few cache lines that stay hot (a
+// minibatch has a few thousand distinct keys at most in practice). clear() keeps the memory.
+template <int kWords>
+class DistinctKeys {
+ public:
+  void clear() {
+    hashes_.clear();
+    keys_.clear();
+    Rehash(kInitialSlots);
+  }
+  int32_t size() const { return static_cast<int32_t>(hashes_.size()); }
+  // The id of the key (of this hash), a new one when the key was not seen before.
+  int32_t Find(uint64_t hash, const float* key) {
+    for (size_t i = hash & mask_;; i = (i + 1) & mask_) {
+      const int32_t id = slots_[i];
+      if (id < 0) {
+        const int32_t fresh = size();
+        slots_[i] = fresh;
+        hashes_.push_back(hash);
+        keys_.insert(keys_.end(), key, key + kWords);
+        if (2 * hashes_.size() > slots_.size()) Rehash(2 * slots_.size());
+        return fresh;
+      }
+      if (hashes_[id] == hash && std::memcmp(keys_.data() + static_cast<size_t>(id) * kWords, key,
+                                             sizeof(float) * kWords) == 0)
+        return id;
+    }
+  }
+
+ private:
+  static constexpr size_t kInitialSlots = 1024;
+  void Rehash(size_t n) {
+    slots_.assign(n, -1);
+    mask_ = n - 1;
+    for (size_t id = 0; id < hashes_.size(); ++id) {
+      size_t i = hashes_[id] & mask_;
+      while (slots_[i] >= 0) i = (i + 1) & mask_;
+      slots_[i] = static_cast<int32_t>(id);
+    }
+  }
+  std::vector<int32_t> slots_;
+  std::vector<uint64_t> hashes_;
+  std::vector<float> keys_;
+  size_t mask_ = 0;
+};
+
+struct DistinctRows {
+  int32_t* object_id;
+  int32_t* object_src;
+  int32_t* action_id;
+  int32_t* action_src;
+  int32_t* counts;
+};
+
+// Fills one group's distinct-row residuals from its observations [samples, 122].
+void FindDistinctRows(const float* obs, int64_t samples, const DistinctRows& out) {
+  thread_local DistinctKeys<kFeatures> objects;
+  thread_local DistinctKeys<kActionFloats> actions;
+  objects.clear();
+  for (int64_t s = 0; s < samples; ++s) {
+    for (int r = 0; r < kRows; ++r) {
+      const float* row = obs + s * kObs + r * kFeatures;
+      int32_t id = -1;
+      if (RowPresent(row)) {
+        const int32_t seen = objects.size();
+        id = objects.Find(ObjectRowHash(row), row);
+        if (id == seen) out.object_src[id] = static_cast<int32_t>(s * kObs + r * kFeatures);
+      }
+      out.object_id[s * kRows + r] = id;
+    }
+  }
+  out.counts[0] = objects.size();
+  actions.clear();
+  for (int64_t s = 0; s < samples; ++s) {
+    const int32_t seen = actions.size();
+    const int32_t id = actions.Find(ActionTupleHash(obs + s * kObs + kActionsAt), obs + s * kObs + kActionsAt);
+    if (id == seen) out.action_src[id] = static_cast<int32_t>(s);
+    out.action_id[s] = id;
+  }
+  out.counts[1] = actions.size();
+}
+
+// x[0..9): distinct object rows src[0..n) of a lane block (lanes past n zero). Reading 16 floats
+// from a row start stays inside its observation (at most float 99 + 16 of 122).
+inline void LoadObjectRowLanes(const float* obs, const int32_t* src, int n, v16* x) {
+  v16 m[16];
+  for (int s = 0; s < 16; ++s) m[s] = s < n ? Load<v16>(obs + src[s]) : v16{};
+  Transpose16(m);
+  for (int k = 0; k < kFeatures; ++k) x[k] = m[k];
+}
+
+// pts[0..14): the action points of samples src[0..n) (lanes past n zero).
+inline void LoadActionLanes(const float* obs, const int32_t* src, int n, v16* pts) {
+  v16 m[16];
+  for (int s = 0; s < 16; ++s) {
+    m[s] = v16{};
+    if (s < n) std::memcpy(&m[s], obs + static_cast<int64_t>(src[s]) * kObs + kActionsAt, sizeof(float) * kActionFloats);
+  }
+  Transpose16(m);
+  for (int k = 0; k < kActionFloats; ++k) pts[k] = m[k];
+}
+
+// enc[u][0..16) for distinct object rows u in [u0, u1).
+template <bool kRelu>
+void EncodeObjectRows(const Weights& w, const float* obs, const int32_t* src, int64_t u0, int64_t u1, float* enc) {
+  v16 x[kFeatures], h[kH1], z[kE];
+  for (int64_t b0 = u0; b0 < u1; b0 += kLanes) {
+    const int n = static_cast<int>(std::min<int64_t>(kLanes, u1 - b0));
+    LoadObjectRowLanes(obs, src + b0, n, x);
+    ObjectRowLanes<kRelu>(w, x, h, z);
+    StoreTransposed(z, kE, n, kE, enc + b0 * kE);
+  }
+}
+
+// enc[t][0..112) for distinct action tuples t in [t0, t1).
+template <bool kRelu>
+void EncodeActionTuples(const Weights& w, const float* obs, const int32_t* src, int64_t t0, int64_t t1, float* enc) {
+  v16 pts[kActionFloats], za[kSlots * kEA];
+  for (int64_t b0 = t0; b0 < t1; b0 += kLanes) {
+    const int n = static_cast<int>(std::min<int64_t>(kLanes, t1 - b0));
+    LoadActionLanes(obs, src + b0, n, pts);
+    ActionLanes<kRelu>(w, pts, nullptr, za);
+    StoreTransposed(za, kSlots * kEA, n, kSlots * kEA, enc + b0 * kSlots * kEA);
+  }
+}
+
+// The features of samples [s0, s1) from the distinct encodings: the sum and max of the present
+// rows' encodings in row order (the same bits as the lane blocks' pool) and the tuple's encodings.
+void PoolSamples(const DistinctRows& d, const float* object_enc, const float* action_enc, int64_t s0, int64_t s1,
+                 float* feat) {
+  for (int64_t s = s0; s < s1; ++s) {
+    v16 sum = {}, mx = Splat<v16>(-std::numeric_limits<float>::infinity());
+    bool any = false;
+    for (int r = 0; r < kRows; ++r) {
+      const int32_t id = d.object_id[s * kRows + r];
+      if (id < 0) continue;
+      const v16 z = Load<v16>(object_enc + static_cast<int64_t>(id) * kE);
+      sum += z;
+      mx = Max(mx, z);
+      any = true;
+    }
+    float* f = feat + s * kFeat;
+    Store(f, sum);
+    Store(f + kE, any ? mx : v16{});
+    std::memcpy(f + 2 * kE, action_enc + static_cast<int64_t>(d.action_id[s]) * kSlots * kEA,
+                sizeof(float) * kSlots * kEA);
+  }
+}
+
+// The output gradients of one group's distinct rows, summed over the rows equal to each (in
+// sample order): d_object[u][0..16) (before the activation's slope) from the sum and max pools,
+// the max pool's gradient shared equally among tied rows, as jnp.max shares it; d_action[t][0..112).
+void GatherRowGradients(const DistinctRows& d, int64_t samples, const float* object_enc, const float* dfeat,
+                        float* d_object, float* d_action) {
+  const v16 one = Splat<v16>(1.0f), zero = {};
+  for (int64_t s = 0; s < samples; ++s) {
+    const float* df = dfeat + s * kFeat;
+    const int32_t* ids = d.object_id + s * kRows;
+    v16 mx = Splat<v16>(-std::numeric_limits<float>::infinity());
+    bool any = false;
+    for (int r = 0; r < kRows; ++r) {
+      if (ids[r] < 0) continue;
+      mx = Max(mx, Load<v16>(object_enc + static_cast<int64_t>(ids[r]) * kE));
+      any = true;
+    }
+    if (any) {
+      v16 ties = {};
+      for (int r = 0; r < kRows; ++r)
+        if (ids[r] >= 0) ties += Load<v16>(object_enc + static_cast<int64_t>(ids[r]) * kE) == mx ? one : zero;
+      const v16 dmax = Load<v16>(df + kE) / (ties > zero ? ties : one);
+      const v16 dsum = Load<v16>(df);
+      for (int r = 0; r < kRows; ++r) {
+        if (ids[r] < 0) continue;
+        float* dz = d_object + static_cast<int64_t>(ids[r]) * kE;
+        const v16 z = Load<v16>(object_enc + static_cast<int64_t>(ids[r]) * kE);
+        Store(dz, Load<v16>(dz) + (dsum + (z == mx ? dmax : zero)));
+      }
+    }
+    float* da = d_action + static_cast<int64_t>(d.action_id[s]) * kSlots * kEA;
+    for (int a = 0; a < kSlots; ++a) Store(da + a * kEA, Load<v16>(da + a * kEA) + Load<v16>(df + 2 * kE + a * kEA));
+  }
+}
+
+// Weight gradients of the object encoder over distinct rows [u0, u1) (at most kDistinctChunk),
+// given their output gradients d_object: the activations are recomputed per lane block, the
+// products accumulated in per-lane register tiles, the lanes summed once at the end.
+template <bool kRelu>
+void ObjectRowsBackward(const Weights& w, const float* obs, const int32_t* src, const float* d_object, int64_t u0,
+                        int64_t u1, Grads& g) {
+  constexpr int kBlocks = kDistinctChunk / kLanes;
+  const float* W2 = w.W2();
+  v16 x[kBlocks][kFeatures], h[kBlocks][kH1], dz[kBlocks][kE], dh[kBlocks][kH1];
+  int blocks[kBlocks], count = 0;
+  for (int64_t b0 = u0; b0 < u1; b0 += kLanes, ++count) {
+    const int n = static_cast<int>(std::min<int64_t>(kLanes, u1 - b0));
+    v16 z[kE], dzin[kE];
+    LoadObjectRowLanes(obs, src + b0, n, x[count]);
+    ObjectRowLanes<kRelu>(w, x[count], h[count], z);
+    LoadTransposed(d_object + b0 * kE, n, kE, kE, dzin, kE);
+    for (int u = 0; u < kE; ++u) dz[count][u] = dzin[u] * Slope<kRelu>(z[u]);
+    for (int half = 0; half < 2; ++half) {
+      v16 acc[16] = {};
+      for (int u = 0; u < kE; ++u) {
+        const v16 d = dz[count][u];
+        for (int j = 0; j < 16; ++j) acc[j] += d * W2[(16 * half + j) * kE + u];
+      }
+      for (int j = 0; j < 16; ++j) dh[count][16 * half + j] = acc[j] * Slope<kRelu>(h[count][16 * half + j]);
+    }
+    blocks[count] = count;
+  }
+  auto lg = std::make_unique<LaneGrads>();
+  std::memset(lg.get(), 0, sizeof(LaneGrads));
+  // W2 [j][u] += h[j] dz[u];  W1 [k][j] += x[k] dh[j];  biases.
+  for (int j0 = 0; j0 < kH1; j0 += 4)
+    for (int u0 = 0; u0 < kE; u0 += 4)
+      OuterTile<4, 4>(&lg->w2[j0][u0], kE, &h[0][0], kH1, j0, &dz[0][0], kE, u0, blocks, count);
+  for (int k0 = 0; k0 < kFeatures; k0 += 3)
+    for (int j0 = 0; j0 < kH1; j0 += 4)
+      OuterTile<3, 4>(&lg->w1[k0][j0], kH1, &x[0][0], kFeatures, k0, &dh[0][0], kH1, j0, blocks, count);
+  for (int i = 0; i < count; ++i) {
+    for (int j = 0; j < kH1; ++j) lg->b1[j] += dh[i][j];
+    for (int u = 0; u < kE; ++u) lg->b2[u] += dz[i][u];
+  }
+  FoldLanes(*lg, g);
+}
+
+// Weight gradients of the action encoder over distinct tuples [t0, t1), given d_action.
+template <bool kRelu>
+void ActionTuplesBackward(const Weights& w, const float* obs, const int32_t* src, const float* d_action, int64_t t0,
+                          int64_t t1, Grads& g) {
+  static constexpr int kAllSlots[kSlots] = {0, 1, 2, 3, 4, 5, 6};
+  const float* A2 = w.A2();
+  auto lg = std::make_unique<LaneGrads>();
+  std::memset(lg.get(), 0, sizeof(LaneGrads));
+  v16 pts[kActionFloats], u[kSlots][kHA], za[kSlots * kEA], dzin[kSlots * kEA];
+  v16 dza[kSlots][kEA], dua[kSlots][kHA];
+  for (int64_t b0 = t0; b0 < t1; b0 += kLanes) {
+    const int n = static_cast<int>(std::min<int64_t>(kLanes, t1 - b0));
+    LoadActionLanes(obs, src + b0, n, pts);
+    ActionLanes<kRelu>(w, pts, u, za);
+    LoadTransposed(d_action + b0 * kSlots * kEA, n, kSlots * kEA, kSlots * kEA, dzin, kSlots * kEA);
+    for (int a = 0; a < kSlots; ++a) {
+      for (int v = 0; v < kEA; ++v) dza[a][v] = dzin[a * kEA + v] * Slope<kRelu>(za[a * kEA + v]);
+      for (int j = 0; j < kHA; ++j) {
+        v16 acc = {};
+        for (int v = 0; v < kEA; ++v) acc += dza[a][v] * A2[j * kEA + v];
+        dua[a][j] = acc * Slope<kRelu>(u[a][j]);
+      }
+    }
+    for (int j0 = 0; j0 < kHA; j0 += 4)
+      for (int v0 = 0; v0 < kEA; v0 += 4)
+        OuterTile<4, 4>(&lg->a2[j0][v0], kEA, &u[0][0], kHA, j0, &dza[0][0], kEA, v0, kAllSlots, kSlots);
+    for (int a = 0; a < kSlots; ++a) {
+      const v16 p0 = pts[2 * a], p1 = pts[2 * a + 1];
+      for (int j = 0; j < kHA; ++j) {
+        lg->a1[0][j] += p0 * dua[a][j];
+        lg->a1[1][j] += p1 * dua[a][j];
+        lg->c1[j] += dua[a][j];
+      }
+      for (int v = 0; v < kEA; ++v) lg->c2[v] += dza[a][v];
+    }
+  }
+  FoldLanes(*lg, g);
+}
+
+// Checks the distinct-row residual buffers of `samples` samples per group; their pointers.
+ffi::Error DistinctRowsOf(int64_t groups, int64_t samples, int32_t* object_id, int64_t object_id_n, int32_t* object_src,
+                          int64_t object_src_n, int32_t* action_id, int64_t action_id_n, int32_t* action_src,
+                          int64_t action_src_n, int32_t* counts, int64_t counts_n, std::vector<DistinctRows>& out) {
+  if (samples * kObs >= (int64_t{1} << 31))
+    return ffi::Error::InvalidArgument("vsfl_encode: at most 17,602,325 samples per call");
+  if (object_id_n != groups * samples * kRows || object_src_n != groups * samples * kRows ||
+      action_id_n != groups * samples || action_src_n != groups * samples || counts_n != groups * 2)
+    return ffi::Error::InvalidArgument("vsfl_encode: distinct-row residuals of the wrong size");
+  out.resize(groups);
+  for (int64_t g = 0; g < groups; ++g)
+    out[g] = DistinctRows{object_id + g * samples * kRows, object_src + g * samples * kRows, action_id + g * samples,
+                          action_src + g * samples, counts + 2 * g};
+  return ffi::Error::Success();
+}
+
+// A range of one group's distinct object rows (action tuples when `actions`).
+struct DistinctRange {
+  int64_t group;
+  bool actions;
+  int64_t begin, end;
+};
+
+// Every group's distinct rows and tuples cut into ranges of kDistinctChunk.
+std::vector<DistinctRange> DistinctRanges(const std::vector<DistinctRows>& d, bool with_actions) {
+  std::vector<DistinctRange> ranges;
+  for (int64_t g = 0; g < static_cast<int64_t>(d.size()); ++g)
+    for (int kind = 0; kind < (with_actions ? 2 : 1); ++kind)
+      for (int64_t b = 0; b < d[g].counts[kind]; b += kDistinctChunk)
+        ranges.push_back(DistinctRange{g, kind == 1, b, std::min<int64_t>(d[g].counts[kind], b + kDistinctChunk)});
+  return ranges;
+}
+
+// A scratch array of n floats per group (uninitialised, or zero when `zero`), n per group given.
+struct PerGroup {
+  std::vector<std::unique_ptr<float[]>> data;
+  PerGroup(const std::vector<DistinctRows>& d, int kind, int64_t floats_per_row, bool zero) {
+    for (const DistinctRows& rows : d) {
+      const int64_t n = std::max<int64_t>(1, rows.counts[kind] * floats_per_row);
+      data.emplace_back(zero ? new float[n]() : new float[n]);
+    }
+  }
+  float* operator[](int64_t g) { return data[g].get(); }
+};
+
+// Reads the distinct-row residuals of `groups` x `samples` samples, checking their sizes, and with
+// `check_ids` that every id is in range (for residuals that did not come from FindDistinctRows
+// in this process).
+ffi::Error ReadDistinctRows(int64_t groups, int64_t samples, ffi::Buffer<ffi::S32>& object_id,
+                            ffi::Buffer<ffi::S32>& object_src, ffi::Buffer<ffi::S32>& action_id,
+                            ffi::Buffer<ffi::S32>& action_src, ffi::Buffer<ffi::S32>& counts,
+                            std::vector<DistinctRows>& d) {
+  // The residuals are only read; the casts share DistinctRows with FindDistinctRows.
+  if (ffi::Error error = DistinctRowsOf(
+          groups, samples, const_cast<int32_t*>(object_id.typed_data()), object_id.element_count(),
+          const_cast<int32_t*>(object_src.typed_data()), object_src.element_count(),
+          const_cast<int32_t*>(action_id.typed_data()), action_id.element_count(),
+          const_cast<int32_t*>(action_src.typed_data()), action_src.element_count(),
+          const_cast<int32_t*>(counts.typed_data()), counts.element_count(), d);
+      error.failure())
+    return error;
+  for (const DistinctRows& rows : d) {
+    if (rows.counts[0] < 0 || rows.counts[0] > samples * kRows || rows.counts[1] < 0 || rows.counts[1] > samples ||
+        (samples > 0 && rows.counts[1] == 0))
+      return ffi::Error::InvalidArgument("vsfl_encode: distinct-row counts out of range");
+    for (int64_t i = 0; i < samples * kRows; ++i)
+      if (rows.object_id[i] >= rows.counts[0] || rows.object_id[i] < -1)
+        return ffi::Error::InvalidArgument("vsfl_encode: a distinct-row id out of range");
+    for (int64_t i = 0; i < rows.counts[0]; ++i)
+      if (rows.object_src[i] < 0 || rows.object_src[i] > (samples - 1) * kObs + (kRows - 1) * kFeatures)
+        return ffi::Error::InvalidArgument("vsfl_encode: a distinct-row source out of range");
+    for (int64_t s = 0; s < samples; ++s)
+      if (rows.action_id[s] < 0 || rows.action_id[s] >= rows.counts[1])
+        return ffi::Error::InvalidArgument("vsfl_encode: a distinct-tuple id out of range");
+    for (int64_t t = 0; t < rows.counts[1]; ++t)
+      if (rows.action_src[t] < 0 || rows.action_src[t] >= samples)
+        return ffi::Error::InvalidArgument("vsfl_encode: a distinct-tuple source out of range");
+  }
+  return ffi::Error::Success();
+}
+
+ffi::Error FindDistinct(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> obs, ffi::ResultBuffer<ffi::S32> object_id,
+                        ffi::ResultBuffer<ffi::S32> object_src, ffi::ResultBuffer<ffi::S32> action_id,
+                        ffi::ResultBuffer<ffi::S32> action_src, ffi::ResultBuffer<ffi::S32> counts) {
+  const auto dims = obs.dimensions();
+  if (dims.size() < 2 || dims.back() != kObs)
+    return ffi::Error::InvalidArgument("vsfl_distinct_rows: observations must be (groups..., samples, 122)");
+  const int64_t samples = dims[dims.size() - 2], groups = LeadingProduct(dims, 2);
+  std::vector<DistinctRows> d;
+  if (ffi::Error error = DistinctRowsOf(
+          groups, samples, object_id->typed_data(), object_id->element_count(), object_src->typed_data(),
+          object_src->element_count(), action_id->typed_data(), action_id->element_count(),
+          action_src->typed_data(), action_src->element_count(), counts->typed_data(), counts->element_count(), d);
+      error.failure())
+    return error;
+  ParallelFor(pool, groups, [&](int64_t g) { FindDistinctRows(obs.typed_data() + g * samples * kObs, samples, d[g]); });
+  return ffi::Error::Success();
+}
+
 ffi::Error Encode(ffi::ThreadPool pool, int64_t relu, ffi::Buffer<ffi::F32> obs, ffi::Buffer<ffi::F32> w1,
                   ffi::Buffer<ffi::F32> b1, ffi::Buffer<ffi::F32> w2, ffi::Buffer<ffi::F32> b2,
                   ffi::Buffer<ffi::F32> a1, ffi::Buffer<ffi::F32> c1, ffi::Buffer<ffi::F32> a2,
-                  ffi::Buffer<ffi::F32> c2, ffi::ResultBuffer<ffi::F32> feat_out) {
+                  ffi::Buffer<ffi::F32> c2, ffi::Buffer<ffi::S32> object_id, ffi::Buffer<ffi::S32> object_src,
+                  ffi::Buffer<ffi::S32> action_id, ffi::Buffer<ffi::S32> action_src, ffi::Buffer<ffi::S32> counts,
+                  ffi::ResultBuffer<ffi::F32> feat_out) {
   Layout l;
   std::vector<Weights> weights;
   if (ffi::Error error = ReadEncoders(obs, w1, b1, w2, b2, a1, c1, a2, c2, l, weights); error.failure()) return error;
-  const int64_t per_group = (l.samples + kChunk - 1) / kChunk;
+  std::vector<DistinctRows> d;
+  if (ffi::Error error = ReadDistinctRows(l.groups, l.samples, object_id, object_src, action_id, action_src, counts, d);
+      error.failure())
+    return error;
   const float* o = obs.typed_data();
-  float* feat = feat_out->typed_data();
-  auto body = [&](int64_t item) {
-    const int64_t g = item / per_group, c = item % per_group;
-    const int64_t s0 = c * kChunk, s1 = std::min(l.samples, s0 + kChunk);
-    const float* og = o + g * l.samples * kObs;
-    float* fg = feat + g * l.samples * kFeat;
-    if (relu) {
-      ForwardChunk<true>(weights[g], og, fg, s0, s1);
+  PerGroup object_enc(d, 0, kE, false), action_enc(d, 1, kSlots * kEA, false);
+  const std::vector<DistinctRange> ranges = DistinctRanges(d, true);
+  ParallelFor(pool, static_cast<int64_t>(ranges.size()), [&](int64_t i) {
+    const DistinctRange& r = ranges[i];
+    const float* og = o + r.group * l.samples * kObs;
+    const Weights& w = weights[r.group];
+    if (r.actions) {
+      (relu ? EncodeActionTuples<true> : EncodeActionTuples<false>)(w, og, d[r.group].action_src, r.begin, r.end,
+                                                                    action_enc[r.group]);
     } else {
-      ForwardChunk<false>(weights[g], og, fg, s0, s1);
+      (relu ? EncodeObjectRows<true> : EncodeObjectRows<false>)(w, og, d[r.group].object_src, r.begin, r.end,
+                                                                object_enc[r.group]);
     }
-  };
-  ParallelFor(pool, l.groups * per_group, body);
+  });
+  const int64_t per_group = (l.samples + kChunk - 1) / kChunk;
+  float* feat = feat_out->typed_data();
+  ParallelFor(pool, l.groups * per_group, [&](int64_t item) {
+    const int64_t g = item / per_group, c = item % per_group;
+    PoolSamples(d[g], object_enc[g], action_enc[g], c * kChunk, std::min(l.samples, (c + 1) * kChunk),
+                feat + g * l.samples * kFeat);
+  });
   return ffi::Error::Success();
 }
 
 ffi::Error EncodeBwd(ffi::ThreadPool pool, int64_t relu, ffi::Buffer<ffi::F32> obs, ffi::Buffer<ffi::F32> w1,
                      ffi::Buffer<ffi::F32> b1, ffi::Buffer<ffi::F32> w2, ffi::Buffer<ffi::F32> b2,
                      ffi::Buffer<ffi::F32> a1, ffi::Buffer<ffi::F32> c1, ffi::Buffer<ffi::F32> a2,
-                     ffi::Buffer<ffi::F32> c2, ffi::Buffer<ffi::F32> dfeat, ffi::ResultBuffer<ffi::F32> dw1,
+                     ffi::Buffer<ffi::F32> c2, ffi::Buffer<ffi::S32> object_id, ffi::Buffer<ffi::S32> object_src,
+                     ffi::Buffer<ffi::S32> action_id, ffi::Buffer<ffi::S32> action_src, ffi::Buffer<ffi::S32> counts,
+                     ffi::Buffer<ffi::F32> dfeat, ffi::ResultBuffer<ffi::F32> dw1,
                      ffi::ResultBuffer<ffi::F32> db1, ffi::ResultBuffer<ffi::F32> dw2, ffi::ResultBuffer<ffi::F32> db2,
                      ffi::ResultBuffer<ffi::F32> da1, ffi::ResultBuffer<ffi::F32> dc1,
                      ffi::ResultBuffer<ffi::F32> da2, ffi::ResultBuffer<ffi::F32> dc2) {
@@ -680,27 +1033,47 @@ ffi::Error EncodeBwd(ffi::ThreadPool pool, int64_t relu, ffi::Buffer<ffi::F32> o
   if (ffi::Error error = ReadEncoders(obs, w1, b1, w2, b2, a1, c1, a2, c2, l, weights); error.failure()) return error;
   if (dfeat.element_count() != l.groups * l.samples * kFeat)
     return ffi::Error::InvalidArgument("vsfl_encode_bwd: feature gradients of the wrong size");
-  const int64_t per_group = (l.samples + kChunk - 1) / kChunk;
-  std::vector<Grads> parts(std::max<int64_t>(1, l.groups * per_group));
-  auto body = [&](int64_t item) {
-    const int64_t g = item / per_group, c = item % per_group;
-    const int64_t s0 = c * kChunk, s1 = std::min(l.samples, s0 + kChunk);
-    const float* og = obs.typed_data() + g * l.samples * kObs;
-    const float* dg = dfeat.typed_data() + g * l.samples * kFeat;
-    if (relu) {
-      BackwardChunk<true>(weights[g], og, dg, s0, s1, parts[item]);
+  std::vector<DistinctRows> d;
+  if (ffi::Error error = ReadDistinctRows(l.groups, l.samples, object_id, object_src, action_id, action_src, counts, d);
+      error.failure())
+    return error;
+  const float* o = obs.typed_data();
+  const std::vector<DistinctRange> object_ranges = DistinctRanges(d, false);
+  // 1. The distinct object rows' encodings (the max pool's ties need them).
+  PerGroup object_enc(d, 0, kE, false);
+  ParallelFor(pool, static_cast<int64_t>(object_ranges.size()), [&](int64_t i) {
+    const DistinctRange& r = object_ranges[i];
+    (relu ? EncodeObjectRows<true> : EncodeObjectRows<false>)(weights[r.group], o + r.group * l.samples * kObs,
+                                                              d[r.group].object_src, r.begin, r.end,
+                                                              object_enc[r.group]);
+  });
+  // 2. Their output gradients, summed over equal rows in sample order.
+  PerGroup d_object(d, 0, kE, true), d_action(d, 1, kSlots * kEA, true);
+  ParallelFor(pool, l.groups, [&](int64_t g) {
+    GatherRowGradients(d[g], l.samples, object_enc[g], dfeat.typed_data() + g * l.samples * kFeat, d_object[g],
+                       d_action[g]);
+  });
+  // 3. The weight gradients per range, added in range order.
+  const std::vector<DistinctRange> ranges = DistinctRanges(d, true);
+  std::vector<Grads> parts(ranges.size());
+  ParallelFor(pool, static_cast<int64_t>(ranges.size()), [&](int64_t i) {
+    const DistinctRange& r = ranges[i];
+    const float* og = o + r.group * l.samples * kObs;
+    const Weights& w = weights[r.group];
+    if (r.actions) {
+      (relu ? ActionTuplesBackward<true> : ActionTuplesBackward<false>)(w, og, d[r.group].action_src,
+                                                                        d_action[r.group], r.begin, r.end, parts[i]);
     } else {
-      BackwardChunk<false>(weights[g], og, dg, s0, s1, parts[item]);
+      (relu ? ObjectRowsBackward<true> : ObjectRowsBackward<false>)(w, og, d[r.group].object_src, d_object[r.group],
+                                                                    r.begin, r.end, parts[i]);
     }
-  };
-  ParallelFor(pool, l.groups * per_group, body);
-  for (int64_t g = 0; g < l.groups; ++g) {
-    Grads total;
-    for (int64_t c = 0; c < per_group; ++c) total.Add(parts[g * per_group + c]);
-    WriteGrads(total, dw1->typed_data() + g * kFeatures * kH1, db1->typed_data() + g * kH1,
+  });
+  std::vector<Grads> totals(l.groups);
+  for (size_t i = 0; i < ranges.size(); ++i) totals[ranges[i].group].Add(parts[i]);
+  for (int64_t g = 0; g < l.groups; ++g)
+    WriteGrads(totals[g], dw1->typed_data() + g * kFeatures * kH1, db1->typed_data() + g * kH1,
                dw2->typed_data() + g * kH1 * kE, db2->typed_data() + g * kE, da1->typed_data() + g * 2 * kHA,
                dc1->typed_data() + g * kHA, da2->typed_data() + g * kHA * kEA, dc2->typed_data() + g * kEA);
-  }
   return ffi::Error::Success();
 }
 
@@ -760,7 +1133,7 @@ void TowerChunk(const Weights& w, const float* obs, const float* m0k, const floa
     for (int half = 0; half < 2; ++half) {
       n[half] = static_cast<int>(std::clamp<int64_t>(s1 - t - half * kLanes, 0, kLanes));
       LoadLanes(obs + (t + half * kLanes) * kObs, n[half], in);
-      ForwardLanes<kRelu>(w, in, feat[half], nullptr);
+      ForwardLanes<kRelu>(w, in, feat[half]);
     }
     DenseLanes<kHidden>(feat[0], feat[1], kFeat, m0k, h0, m0b, h0, x0.data(), x0.data() + h0);
     DenseLanes<kHidden>(x0.data(), x0.data() + h0, h0, m1k, h1, m1b, h1, x1.data(), x1.data() + h1);
@@ -1079,13 +1452,31 @@ ffi::Error TanhDenseBwd(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buff
       .Arg<ffi::Buffer<ffi::F32>>() /* a2 */ \
       .Arg<ffi::Buffer<ffi::F32>>() /* c2 */
 
+#define VSFL_DISTINCT_ROW_ARGS                    \
+  .Arg<ffi::Buffer<ffi::S32>>() /* object_id */  \
+      .Arg<ffi::Buffer<ffi::S32>>() /* object_src */ \
+      .Arg<ffi::Buffer<ffi::S32>>() /* action_id */  \
+      .Arg<ffi::Buffer<ffi::S32>>() /* action_src */ \
+      .Arg<ffi::Buffer<ffi::S32>>() /* counts */
+
 XLA_FFI_DEFINE_HANDLER_SYMBOL(VsflEncode, Encode,
                               ffi::Ffi::Bind()
                                   .Ctx<ffi::ThreadPool>()
                                   .Attr<int64_t>("relu")
                                   .Arg<ffi::Buffer<ffi::F32>>()  // obs
                                   VSFL_WEIGHT_ARGS
+                                  VSFL_DISTINCT_ROW_ARGS
                                   .Ret<ffi::Buffer<ffi::F32>>());  // features
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(VsflDistinctRows, FindDistinct,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()    // obs
+                                  .Ret<ffi::Buffer<ffi::S32>>()    // object_id
+                                  .Ret<ffi::Buffer<ffi::S32>>()    // object_src
+                                  .Ret<ffi::Buffer<ffi::S32>>()    // action_id
+                                  .Ret<ffi::Buffer<ffi::S32>>()    // action_src
+                                  .Ret<ffi::Buffer<ffi::S32>>());  // counts
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(VsflEncodeBwd, EncodeBwd,
                               ffi::Ffi::Bind()
@@ -1093,6 +1484,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VsflEncodeBwd, EncodeBwd,
                                   .Attr<int64_t>("relu")
                                   .Arg<ffi::Buffer<ffi::F32>>()  // obs
                                   VSFL_WEIGHT_ARGS
+                                  VSFL_DISTINCT_ROW_ARGS
                                   .Arg<ffi::Buffer<ffi::F32>>()    // d features
                                   .Ret<ffi::Buffer<ffi::F32>>()    // d w1
                                   .Ret<ffi::Buffer<ffi::F32>>()    // d b1
