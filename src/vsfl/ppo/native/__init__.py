@@ -12,8 +12,8 @@ encoder 2 -> 8 -> 16 over the 7 action rows, in slot order) two ways:
   ~30,000 present object rows but only ~450 distinct ones on the template, ~3,100 under DR), on
   blocks of 16 distinct rows with one row per vector lane, pool each sample's features from the
   rows' encodings, and run on XLA's intra-op thread pool. The same function as encoding every
-  row; the update's gradient step is ~1.3x faster with the per-row kernel than with XLA, and
-  ~1.1x faster again with the distinct rows (benchmarks/RESULTS.md).
+  row; the update's gradient step is ~1.3x faster with the per-row kernel than with XLA, and the
+  update ~14% (template) or ~6% (DR) faster again with the distinct rows (benchmarks/RESULTS.md).
 
 For training, `dense_grads` computes a dense layer's weight gradients (x^T g and the column sums
 of g) in one call, ~1.5x faster than XLA:CPU's x^T g over a minibatch of 4,096 samples
