@@ -194,11 +194,11 @@ void LoadWeights(const WeightPointers& p, int64_t g, Weights& w) {
 }
 
 // ---------------------------------------------------------------------------------------------
-// Lane blocks: the encoders run on kLanes samples at a time with one sample per vector lane, so
-// every product is a full-width multiply-add by a broadcast weight, the activations and the pool
-// over rows are lane-wise, and nothing is reduced across lanes until a chunk's weight gradients
-// are summed. Observations and feature (gradients) are transposed into and out of this layout
-// 16 x 16 at a time in registers.
+// Lane blocks: the encoders run on kLanes samples (acting) or kLanes distinct rows (training) at
+// a time with one per vector lane, so every product is a full-width multiply-add by a broadcast
+// weight, the activations (and, for samples, the pool over rows) are lane-wise, and nothing is
+// reduced across lanes until a chunk's weight gradients are summed. Observations, rows and
+// feature (gradients) are transposed into and out of this layout 16 x 16 at a time in registers.
 
 constexpr int kLanes = 16;
 constexpr int kPadded = 128;  // an observation padded to whole vectors
