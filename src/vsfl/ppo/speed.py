@@ -80,9 +80,11 @@ def update_flops(config: PPOConfig) -> float:
     return per_sample * config.batch_size * config.update_epochs
 
 
-ROLLOUT_REPEATS_PER_REPEAT = 5
-"""The rollout phase is timed over this many times `repeats` calls (median): one takes ~0.1 s on
-the 2-core machine, where single calls vary by +-30%."""
+ROLLOUT_REPEATS_PER_REPEAT = 15
+"""The rollout phase is timed over this many times `repeats` calls (median): one takes ~0.075 s
+on the 2-core machine, where single calls vary by +-30%, and 45 calls (~3.4 s) keep a slow
+stretch of the VM of a second or two from setting the median (15 calls, ~1.1 s, gave 0.102 and
+0.119 s in two runs of five against ~0.075 s; the baseline's rollout is timed over ~18 s)."""
 
 
 def measure_ours(config: PPOConfig | None = None, repeats: int = 3, log: Callable[[str], None] = print) -> dict:
