@@ -21,8 +21,10 @@ The two shared encoders are computed by one of two kernels (`Tower.kernel`, or t
 variable `VSFL_NETWORK_KERNEL` when that is "auto"):
 
 - "native" (`vsfl.ppo.native`): C++ custom calls for the CPU, forward and backward, that skip the
-  absent object rows. "auto" picks it on the CPU when it builds and the encoder widths are the
-  default (32, 16, 8, 16). It makes the update's gradient step ~2x faster (benchmarks/RESULTS.md).
+  absent object rows and, in training, encode each distinct row of a minibatch once (blocks are
+  static, so rows repeat). "auto" picks it on the CPU when it builds and the encoder widths are
+  the default (32, 16, 8, 16). It makes the update's gradient step ~2x faster
+  (benchmarks/RESULTS.md).
 - "xla": jnp operations. On batches of `ROW_BY_ROW_MIN_SAMPLES` samples or more (the update's
   minibatches) the encoders are applied row by row (12 products [B, 9] @ [9, 32], 7 of
   [B, 2] @ [2, 8]) instead of as one product over [B x 12, 9]: XLA:CPU runs that form of the PPO
