@@ -887,10 +887,10 @@ ffi::Error DistinctRowsOf(int64_t groups, int64_t samples, int32_t* object_id, i
                           int64_t object_src_n, int32_t* action_id, int64_t action_id_n, int32_t* action_src,
                           int64_t action_src_n, int32_t* counts, int64_t counts_n, std::vector<DistinctRows>& out) {
   if (samples * kObs >= (int64_t{1} << 31))
-    return ffi::Error::InvalidArgument("vsfl_encode: at most 17,602,325 samples per call");
+    return ffi::Error::InvalidArgument("distinct rows: at most 17,602,325 samples per call");
   if (object_id_n != groups * samples * kRows || object_src_n != groups * samples * kRows ||
       action_id_n != groups * samples || action_src_n != groups * samples || counts_n != groups * 2)
-    return ffi::Error::InvalidArgument("vsfl_encode: distinct-row residuals of the wrong size");
+    return ffi::Error::InvalidArgument("distinct rows: residuals of the wrong size");
   out.resize(groups);
   for (int64_t g = 0; g < groups; ++g)
     out[g] = DistinctRows{object_id + g * samples * kRows, object_src + g * samples * kRows, action_id + g * samples,
@@ -927,9 +927,9 @@ struct PerGroup {
   float* operator[](int64_t g) { return data[g].get(); }
 };
 
-// Reads the distinct-row residuals of `groups` x `samples` samples, checking their sizes, and with
-// `check_ids` that every id is in range (for residuals that did not come from FindDistinctRows
-// in this process).
+// Reads the distinct-row residuals of `groups` x `samples` samples, checking their sizes and that
+// every count, id and source is in range, so that residuals that did not come from
+// FindDistinctRows for these observations are an error, not an out-of-bounds read.
 ffi::Error ReadDistinctRows(int64_t groups, int64_t samples, ffi::Buffer<ffi::S32>& object_id,
                             ffi::Buffer<ffi::S32>& object_src, ffi::Buffer<ffi::S32>& action_id,
                             ffi::Buffer<ffi::S32>& action_src, ffi::Buffer<ffi::S32>& counts,
@@ -946,19 +946,19 @@ ffi::Error ReadDistinctRows(int64_t groups, int64_t samples, ffi::Buffer<ffi::S3
   for (const DistinctRows& rows : d) {
     if (rows.counts[0] < 0 || rows.counts[0] > samples * kRows || rows.counts[1] < 0 || rows.counts[1] > samples ||
         (samples > 0 && rows.counts[1] == 0))
-      return ffi::Error::InvalidArgument("vsfl_encode: distinct-row counts out of range");
+      return ffi::Error::InvalidArgument("distinct rows: distinct-row counts out of range");
     for (int64_t i = 0; i < samples * kRows; ++i)
       if (rows.object_id[i] >= rows.counts[0] || rows.object_id[i] < -1)
-        return ffi::Error::InvalidArgument("vsfl_encode: a distinct-row id out of range");
+        return ffi::Error::InvalidArgument("distinct rows: a distinct-row id out of range");
     for (int64_t i = 0; i < rows.counts[0]; ++i)
       if (rows.object_src[i] < 0 || rows.object_src[i] > (samples - 1) * kObs + (kRows - 1) * kFeatures)
-        return ffi::Error::InvalidArgument("vsfl_encode: a distinct-row source out of range");
+        return ffi::Error::InvalidArgument("distinct rows: a distinct-row source out of range");
     for (int64_t s = 0; s < samples; ++s)
       if (rows.action_id[s] < 0 || rows.action_id[s] >= rows.counts[1])
-        return ffi::Error::InvalidArgument("vsfl_encode: a distinct-tuple id out of range");
+        return ffi::Error::InvalidArgument("distinct rows: a distinct-tuple id out of range");
     for (int64_t t = 0; t < rows.counts[1]; ++t)
       if (rows.action_src[t] < 0 || rows.action_src[t] >= samples)
-        return ffi::Error::InvalidArgument("vsfl_encode: a distinct-tuple source out of range");
+        return ffi::Error::InvalidArgument("distinct rows: a distinct-tuple source out of range");
   }
   return ffi::Error::Success();
 }
@@ -981,6 +981,25 @@ ffi::Error FindDistinct(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> obs, ffi::Re
   return ffi::Error::Success();
 }
 
+// The encodings of every group's distinct object rows and, when action_enc is not null, of its
+// distinct action tuples (obs: `samples` observations per group).
+void EncodeDistinct(ffi::ThreadPool& pool, bool relu, const std::vector<Weights>& weights, const float* obs,
+                    int64_t samples, const std::vector<DistinctRows>& d, PerGroup& object_enc, PerGroup* action_enc) {
+  const std::vector<DistinctRange> ranges = DistinctRanges(d, action_enc != nullptr);
+  ParallelFor(pool, static_cast<int64_t>(ranges.size()), [&](int64_t i) {
+    const DistinctRange& r = ranges[i];
+    const float* og = obs + r.group * samples * kObs;
+    const Weights& w = weights[r.group];
+    if (r.actions) {
+      (relu ? EncodeActionTuples<true> : EncodeActionTuples<false>)(w, og, d[r.group].action_src, r.begin, r.end,
+                                                                    (*action_enc)[r.group]);
+    } else {
+      (relu ? EncodeObjectRows<true> : EncodeObjectRows<false>)(w, og, d[r.group].object_src, r.begin, r.end,
+                                                                object_enc[r.group]);
+    }
+  });
+}
+
 ffi::Error Encode(ffi::ThreadPool pool, int64_t relu, ffi::Buffer<ffi::F32> obs, ffi::Buffer<ffi::F32> w1,
                   ffi::Buffer<ffi::F32> b1, ffi::Buffer<ffi::F32> w2, ffi::Buffer<ffi::F32> b2,
                   ffi::Buffer<ffi::F32> a1, ffi::Buffer<ffi::F32> c1, ffi::Buffer<ffi::F32> a2,
@@ -994,21 +1013,8 @@ ffi::Error Encode(ffi::ThreadPool pool, int64_t relu, ffi::Buffer<ffi::F32> obs,
   if (ffi::Error error = ReadDistinctRows(l.groups, l.samples, object_id, object_src, action_id, action_src, counts, d);
       error.failure())
     return error;
-  const float* o = obs.typed_data();
   PerGroup object_enc(d, 0, kE, false), action_enc(d, 1, kSlots * kEA, false);
-  const std::vector<DistinctRange> ranges = DistinctRanges(d, true);
-  ParallelFor(pool, static_cast<int64_t>(ranges.size()), [&](int64_t i) {
-    const DistinctRange& r = ranges[i];
-    const float* og = o + r.group * l.samples * kObs;
-    const Weights& w = weights[r.group];
-    if (r.actions) {
-      (relu ? EncodeActionTuples<true> : EncodeActionTuples<false>)(w, og, d[r.group].action_src, r.begin, r.end,
-                                                                    action_enc[r.group]);
-    } else {
-      (relu ? EncodeObjectRows<true> : EncodeObjectRows<false>)(w, og, d[r.group].object_src, r.begin, r.end,
-                                                                object_enc[r.group]);
-    }
-  });
+  EncodeDistinct(pool, relu != 0, weights, obs.typed_data(), l.samples, d, object_enc, &action_enc);
   const int64_t per_group = (l.samples + kChunk - 1) / kChunk;
   float* feat = feat_out->typed_data();
   ParallelFor(pool, l.groups * per_group, [&](int64_t item) {
@@ -1038,15 +1044,9 @@ ffi::Error EncodeBwd(ffi::ThreadPool pool, int64_t relu, ffi::Buffer<ffi::F32> o
       error.failure())
     return error;
   const float* o = obs.typed_data();
-  const std::vector<DistinctRange> object_ranges = DistinctRanges(d, false);
   // 1. The distinct object rows' encodings (the max pool's ties need them).
   PerGroup object_enc(d, 0, kE, false);
-  ParallelFor(pool, static_cast<int64_t>(object_ranges.size()), [&](int64_t i) {
-    const DistinctRange& r = object_ranges[i];
-    (relu ? EncodeObjectRows<true> : EncodeObjectRows<false>)(weights[r.group], o + r.group * l.samples * kObs,
-                                                              d[r.group].object_src, r.begin, r.end,
-                                                              object_enc[r.group]);
-  });
+  EncodeDistinct(pool, relu != 0, weights, o, l.samples, d, object_enc, nullptr);
   // 2. Their output gradients, summed over equal rows in sample order.
   PerGroup d_object(d, 0, kE, true), d_action(d, 1, kSlots * kEA, true);
   ParallelFor(pool, l.groups, [&](int64_t g) {
