@@ -278,11 +278,24 @@ void LoadLanes(const float* obs, int n, LaneInput& in) {
   }
 }
 
+// The second layer of either encoder on a lane block: z[0..16) = act(B + sum_j h[j] W[j][.]) for
+// kIn hidden activations h and W [kIn][16] row-major (both encoders output 16 floats).
+template <bool kRelu, int kIn>
+inline void EncodingLayer(const v16* h, const float* W, const float* B, v16* z) {
+  static_assert(kE == 16 && kEA == 16, "both encoders output 16 floats");
+  for (int u = 0; u < 16; ++u) z[u] = Splat<v16>(B[u]);
+  for (int j = 0; j < kIn; ++j) {
+    const v16 hj = h[j];
+    for (int u = 0; u < 16; ++u) z[u] += hj * W[j * 16 + u];
+  }
+  for (int u = 0; u < 16; ++u) z[u] = Activate<kRelu>(z[u]);
+}
+
 // One block of 16 object rows, one row per lane (x[k]: feature k of every row): the hidden
 // activations h[0..32) and the encodings z[0..16) of the object encoder.
 template <bool kRelu>
 inline void ObjectRowLanes(const Weights& w, const v16* x, v16* h, v16* z) {
-  const float *W1 = w.W1(), *B1 = w.B1(), *W2 = w.W2(), *B2 = w.B2();
+  const float *W1 = w.W1(), *B1 = w.B1();
   for (int half = 0; half < 2; ++half) {
     v16 acc[16];
     for (int j = 0; j < 16; ++j) acc[j] = Splat<v16>(B1[16 * half + j]);
@@ -292,12 +305,7 @@ inline void ObjectRowLanes(const Weights& w, const v16* x, v16* h, v16* z) {
     }
     for (int j = 0; j < 16; ++j) h[16 * half + j] = Activate<kRelu>(acc[j]);
   }
-  for (int u = 0; u < kE; ++u) z[u] = Splat<v16>(B2[u]);
-  for (int j = 0; j < kH1; ++j) {
-    const v16 hj = h[j];
-    for (int u = 0; u < kE; ++u) z[u] += hj * W2[j * kE + u];
-  }
-  for (int u = 0; u < kE; ++u) z[u] = Activate<kRelu>(z[u]);
+  EncodingLayer<kRelu, kH1>(h, w.W2(), w.B2(), z);
 }
 
 // One block of 16 action-row tuples (the 7 click points of a scene), one tuple per lane
@@ -311,13 +319,7 @@ inline void ActionLanes(const Weights& w, const v16* pts, v16 (*u)[kHA], v16* za
     v16 u_local[kHA];
     v16* uu = u ? u[a] : u_local;
     for (int j = 0; j < kHA; ++j) uu[j] = Activate<kRelu>(C1[j] + p0 * A1[j] + p1 * A1[kHA + j]);
-    v16* z = za + a * kEA;
-    for (int v = 0; v < kEA; ++v) z[v] = Splat<v16>(C2[v]);
-    for (int j = 0; j < kHA; ++j) {
-      const v16 uj = uu[j];
-      for (int v = 0; v < kEA; ++v) z[v] += uj * A2[j * kEA + v];
-    }
-    for (int v = 0; v < kEA; ++v) z[v] = Activate<kRelu>(z[v]);
+    EncodingLayer<kRelu, kHA>(uu, A2, C2, za + a * kEA);
   }
 }
 
