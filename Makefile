@@ -2,9 +2,19 @@
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
-# llama-cpp-python (the embedded VLM) compiles from source; the native build segfaults on some
-# virtual CPUs, so build for a fixed x86-64 feature set (REFERENCE.md §4).
-export CMAKE_ARGS ?= -DGGML_NATIVE=OFF -DGGML_AVX=ON -DGGML_AVX2=ON -DGGML_FMA=ON -DGGML_F16C=ON -DGGML_AVX512=ON
+
+# llama-cpp-python (the embedded VLM) compiles llama.cpp from source. Its default build
+# (-march=native) crashed on a virtual CPU that advertised AMX, and a build forced to AVX-512 dies
+# with "Illegal instruction" on a CPU without it, so build for a portable x86-64 level instead of
+# this machine's: AVX2 + FMA + F16C where the CPU has AVX2 (every Intel since Haswell and every AMD
+# Zen; the same wheel then runs on any of them), plain SSE otherwise. llama-cpp-python 0.3.36 cannot
+# load llama.cpp's per-CPU backend variants at run time (GGML_BACKEND_DL), hence one build.
+LLAMA_CPU := $(shell grep -qw avx2 /proc/cpuinfo 2>/dev/null && echo avx2 || echo sse)
+ifeq ($(LLAMA_CPU),avx2)
+export CMAKE_ARGS ?= -DGGML_NATIVE=OFF -DGGML_AVX=ON -DGGML_AVX2=ON -DGGML_FMA=ON -DGGML_F16C=ON -DGGML_AVX512=OFF
+else
+export CMAKE_ARGS ?= -DGGML_NATIVE=OFF -DGGML_AVX=OFF -DGGML_AVX2=OFF -DGGML_FMA=OFF -DGGML_F16C=OFF -DGGML_AVX512=OFF
+endif
 
 .PHONY: demo test install install-test clean
 
@@ -16,12 +26,17 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 	$(BIN)/pip install -q -e .
 	touch $@
 
-$(VENV)/.installed-test: pyproject.toml | $(BIN)/python
+# The stamp names the llama.cpp build level, so a .venv built with other flags (an older forced
+# AVX-512 build) is rebuilt; --no-cache-dir keeps pip from reusing a wheel compiled with them.
+$(VENV)/.installed-test-$(LLAMA_CPU): pyproject.toml | $(BIN)/python
+	rm -f $(VENV)/.installed-test-*
+	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q --no-cache-dir --force-reinstall --no-deps 'llama-cpp-python==0.3.36'
 	$(BIN)/pip install -q -e '.[test,vlm-local]'
 	touch $@ $(VENV)/.installed
 
 install: $(VENV)/.installed
-install-test: $(VENV)/.installed-test
+install-test: $(VENV)/.installed-test-$(LLAMA_CPU)
 
 # The main job, offline.
 demo: install

@@ -3,12 +3,18 @@ weight gradients, batching (vmap over seeds, any leading shape, partial chunks),
 determinism, and the kernel choice and its errors."""
 
 import dataclasses
+import os
+import platform
+import re
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from vsfl import native_build
 from vsfl.constants import MAX_OBJECTS, OBJECT_FEATURES, OBSERVATION_SIZE
 from vsfl.ppo import native
 from vsfl.ppo import networks as nw
@@ -221,6 +227,50 @@ def test_a_missing_compiler_is_a_clear_error(monkeypatch, tmp_path):
     with pytest.raises(native.NativeEncoderError, match="cannot run the C\\+\\+ compiler .*no-such-compiler"):
         native.build()
     assert not list(tmp_path.rglob("*.so"))  # nothing half-written
+
+
+def _cpu_flags() -> set[str]:
+    try:
+        with open("/proc/cpuinfo") as info:
+            return set(next((line for line in info if line.startswith("flags")), "").split())
+    except OSError:
+        return set()
+
+
+# The tests that exercise every register tile of the kernel against XLA (forward, weight
+# gradients, inference, dense gradients, tanh-layer backward).
+TILE_TESTS = ("features_match or weight_gradients_match or tower_forward_matches or dense_grads_equal "
+              "or tanh_affine_has_the_gradients or repeated_rows_are_encoded_once")
+
+
+@pytest.mark.skipif(platform.machine() != "x86_64", reason="x86-64 builds")
+@pytest.mark.parametrize("march,instruction_set,needs", [
+    ("x86-64", "SSE/NEON (128-bit)", set()),
+    ("haswell", "AVX2", {"avx2", "fma"}),
+    ("skylake-avx512", "AVX-512", {"avx512f", "avx512bw", "avx512dq", "avx512vl"}),
+])
+def test_builds_for_every_vector_width_compute_the_same_functions(march, instruction_set, needs, tmp_path):
+    """The register tiles take their shapes from the target's registers (towers.cc): the kernel
+    built for SSE2, AVX2 and AVX-512 (where this CPU runs it) passes the XLA comparisons, and
+    reports the instruction set it was built for."""
+    if not needs <= _cpu_flags():
+        pytest.skip(f"this CPU cannot run a {instruction_set} build")
+    env = {**os.environ, native_build.MARCH_ENV: march, "VSFL_CACHE_DIR": str(tmp_path)}
+    report = subprocess.run([sys.executable, "-c", "from vsfl.ppo import native; print(native.instruction_set())"],
+                            env=env, capture_output=True, text=True, timeout=600)
+    assert report.stdout.strip() == instruction_set, report.stderr[-2000:]
+    tests = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", __file__, "-k", TILE_TESTS],
+                           env=env, capture_output=True, text=True, timeout=900)
+    assert tests.returncode == 0, tests.stdout[-3000:]
+    summary = tests.stdout.strip().splitlines()[-1]
+    assert re.fullmatch(r"\d+ passed, \d+ deselected in .*", summary), summary  # none skipped or failed
+    assert int(summary.split()[0]) >= 15, summary
+
+
+def test_a_bad_target_cpu_is_a_clear_error(monkeypatch):
+    monkeypatch.setenv(native_build.MARCH_ENV, "haswell; rm -rf /")
+    with pytest.raises(native.NativeEncoderError, match="VSFL_NATIVE_MARCH=.* is not a -march name"):
+        native.build()
 
 
 # --- The whole-tower forward (inference) -------------------------------------------------------

@@ -4,8 +4,9 @@ A kernel is one C++ source file shipped in the package. It is compiled on first 
 system C++ compiler (`$CXX`, else the first of c++, g++, clang++ on the PATH) against jaxlib's
 FFI headers, and the shared library is cached under `$VSFL_CACHE_DIR/kernels` (default
 `~/.cache/vsfl/kernels`). The cache key is the source, the jax version, the compile flags and the
-CPU's instruction set (the flags include -march=native); the library is written to a temporary
-file and renamed, so concurrent processes can build the same kernel at once.
+CPU's instruction set (the flags include -march=native, or the -march named by
+$VSFL_NATIVE_MARCH); the library is written to a temporary file and renamed, so concurrent
+processes can build the same kernel at once.
 
 Users of this module: `vsfl.physics.native` (the physics frame loop) and `vsfl.ppo.native` (the
 networks' shared encoders).
@@ -65,8 +66,37 @@ def cpu_signature() -> str:
     return f"{platform.machine()}|{platform.processor()}|{flags}"
 
 
+def cpu_model() -> str:
+    """The CPU's model name (from /proc/cpuinfo; the platform's processor string elsewhere)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name") and ":" in line:
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+MARCH_ENV = "VSFL_NATIVE_MARCH"
+"""Environment variable: the CPU the native kernels are built for, as GCC's -march (default
+"native", this machine's CPU; e.g. "x86-64-v3" for any AVX2 machine of a cluster)."""
+
+
+def target_flags(flags: Sequence[str], error: type[NativeBuildError] = NativeBuildError) -> tuple[str, ...]:
+    """`flags` with "-march=native" replaced by `-march=$VSFL_NATIVE_MARCH` when that is set.
+    Raises `error` for a value that is not a plain -march name."""
+    march = os.environ.get(MARCH_ENV, "").strip()
+    if not march or march == "native":
+        return tuple(flags)
+    if not all(c.isalnum() or c in "-_." for c in march):
+        raise error(f"{MARCH_ENV}={march!r} is not a -march name (e.g. native, x86-64-v3, haswell)")
+    return tuple(f"-march={march}" if flag == "-march=native" else flag for flag in flags)
+
+
 def library_path(source: Path, flags: Sequence[str]) -> Path:
-    """The cached library of `source` built with `flags` on this machine and jax version."""
+    """The cached library of `source` built with `flags` (after `target_flags`) on this machine
+    and jax version."""
+    flags = target_flags(flags)
     key = hashlib.sha256()
     key.update(source.read_bytes())
     key.update(jax.__version__.encode())
@@ -81,6 +111,7 @@ def build(source: Path, flags: Sequence[str], error: type[NativeBuildError] = Na
     Raises `error` (a NativeBuildError) naming the problem: no compiler, a compile error, an
     unwritable cache. Nothing half-written is left in the cache.
     """
+    flags = target_flags(flags, error)
     path = library_path(source, flags)
     if path.exists():
         return path
@@ -146,6 +177,16 @@ class NativeLibrary:
         if not self._registered:
             build_and_register(self.source, self.flags, self.targets, self.error)
             self._registered = True
+
+    def instruction_set(self) -> str:
+        """The vector instruction set the library was compiled for on this machine ("AVX-512",
+        "AVX2", "AVX" or "SSE/NEON (128-bit)"), as the library itself reports it; "unavailable"
+        when it cannot be built here."""
+        if not self.available():
+            return "unavailable"
+        library = ctypes.cdll.LoadLibrary(str(self.build()))
+        library.VsflInstructionSet.restype = ctypes.c_char_p
+        return library.VsflInstructionSet().decode()
 
     def available(self) -> bool:
         """True when the kernel is built (or builds now) and registered with XLA."""

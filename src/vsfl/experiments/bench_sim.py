@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import os
-import platform
 import time
 from collections.abc import Callable
 
@@ -30,11 +29,13 @@ import jax.numpy as jnp
 import numpy as np
 
 from vsfl import constants as C
+from vsfl import native_build
 from vsfl.game import env as E
 from vsfl.game.builtin import TEMPLATE_NAME, template
 from vsfl.game.level_arrays import from_level
 from vsfl.game.pymunk_env import PymunkEnv, wrapper_observation
 from vsfl.physics import jax_sim
+from vsfl.physics import native as physics_native
 from vsfl.physics.pymunk_backend import PymunkGame
 
 
@@ -250,8 +251,9 @@ def bench_iphyre(seconds: float, seed: int = 0) -> Measurement:
 
 def machine_description() -> str:
     scheduler = "on" if "concurrency_optimized_scheduler=true" in os.environ.get("XLA_FLAGS", "") else "off"
-    return (f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, {jax.local_device_count()} JAX "
-            f"{jax.default_backend()} device(s), jax {jax.__version__}, XLA:CPU concurrency scheduler {scheduler}")
+    return (f"{native_build.cpu_model()}, {os.cpu_count()} cores, {jax.local_device_count()} JAX "
+            f"{jax.default_backend()} device(s), jax {jax.__version__}, XLA:CPU concurrency scheduler {scheduler}, "
+            f"native physics kernel built for {physics_native.instruction_set()}")
 
 
 def available_kernels() -> tuple[str, ...]:

@@ -13,6 +13,7 @@ benchmarks/train_speed.py). Timings are medians over repeats after a warm-up (co
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -20,6 +21,9 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 
+from vsfl import native_build
+from vsfl.physics import native as physics_native
+from vsfl.ppo import native as network_native
 from vsfl.ppo.config import PPOConfig
 from vsfl.ppo.gae import gae
 from vsfl.ppo.networks import dense_layer_shapes, make_networks
@@ -144,9 +148,13 @@ TARGETS = {"rollout_ratio": 20.0, "update_fraction_of_matmul": 0.70, "overall_ra
 dense matmul rate, overall >= 1.5x the baseline."""
 
 
-def machine_load() -> tuple[float, float, float]:
-    import os
+def machine() -> dict:
+    """The CPU and the instruction set each native kernel was compiled for on it."""
+    return {"cpu": native_build.cpu_model(), "cores": os.cpu_count(),
+            "physics_kernel": physics_native.instruction_set(), "network_kernel": network_native.instruction_set()}
 
+
+def machine_load() -> tuple[float, float, float]:
     return os.getloadavg()
 
 
@@ -157,7 +165,7 @@ def run_bench_train(config: PPOConfig | None = None, repeats: int = 3, baseline_
     of the figures (see `format_report`)."""
     config = config or PPOConfig()
     load_before = machine_load()
-    results: dict = {"config": config.to_dict(), "load_before": load_before}
+    results: dict = {"config": config.to_dict(), "load_before": load_before, "machine": machine()}
     results["matmul_gflops_per_s"] = matmul_gflops()
     log(f"dense float32 matmul (4096x256 @ 256x256): {results['matmul_gflops_per_s']:.0f} GFLOP/s")
     results["ours"] = measure_ours(config, repeats=repeats, log=log)
@@ -179,7 +187,12 @@ def format_report(results: dict) -> list[str]:
     ours, base = results["ours"], results.get("baseline")
     matmul = max(results["matmul_gflops_per_s"], results.get("matmul_gflops_per_s_after", 0.0))
     fraction = ours["update_gflops_per_s"] / matmul
-    lines = ["| phase | vsfl (JAX) | baseline (SB3 + iphyre) | ratio | target |", "|---|---|---|---|---|"]
+    lines = []
+    if "machine" in results:
+        m = results["machine"]
+        lines += [f"Machine: {m['cpu']}, {m['cores']} cores; native kernels built for {m['physics_kernel']} "
+                  f"(physics) and {m['network_kernel']} (networks).", ""]
+    lines += ["| phase | vsfl (JAX) | baseline (SB3 + iphyre) | ratio | target |", "|---|---|---|---|---|"]
 
     def ratio(a, b):
         return f"{a / b:.2f}x" if b else "-"

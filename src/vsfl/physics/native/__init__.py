@@ -66,6 +66,8 @@ available = _LIBRARY.available
 """True when the native kernel is built (or builds now) and registered with XLA; else one warning."""
 require = _LIBRARY.require
 """Build and register the kernel, raising NativeKernelError if that is impossible."""
+instruction_set = _LIBRARY.instruction_set
+"""The vector instruction set the kernel was compiled for here ("AVX-512", "AVX2", ...)."""
 
 
 def _raw_call(settings: tuple, ball, jn, jt, age, active, scene, radius, params, budget, floor):

@@ -52,10 +52,17 @@ namespace {
 // bits: built for AVX2, 8 lanes ran 38.8 M frames/s against 12.6 M with 16).
 #if defined(__AVX512F__)
 constexpr int kNative = 16;  // AVX-512
+constexpr char kInstructionSet[] = "AVX-512";
 #elif defined(__AVX__)
 constexpr int kNative = 8;  // AVX, AVX2
+#if defined(__AVX2__)
+constexpr char kInstructionSet[] = "AVX2";
+#else
+constexpr char kInstructionSet[] = "AVX";
+#endif
 #else
 constexpr int kNative = 4;  // SSE, NEON
+constexpr char kInstructionSet[] = "SSE/NEON (128-bit)";
 #endif
 constexpr int kPack = 4;     // registers per group: independent dependency chains to overlap
 constexpr int kWidth = kNative * kPack;  // scenes per group
@@ -729,3 +736,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VsflRunFrames, RunFrames,
                                   .Attr<int64_t>("slots")
                                   .Attr<int64_t>("persistence")
                                   .Attr<int64_t>("never_touched"));
+
+// The vector instruction set this library was compiled for (what `vsfl bench` reports).
+extern "C" const char* VsflInstructionSet() { return kInstructionSet; }

@@ -71,6 +71,8 @@ available = _LIBRARY.available
 """True when the kernel is built (or builds now) and registered with XLA; else one warning."""
 require = _LIBRARY.require
 """Build and register the kernel, raising NativeEncoderError if that is impossible."""
+instruction_set = _LIBRARY.instruction_set
+"""The vector instruction set the kernel was compiled for here ("AVX-512", "AVX2", ...)."""
 
 
 def supports(widths: tuple[int, int, int, int]) -> bool:

@@ -76,6 +76,40 @@ typedef int32_t v16i __attribute__((vector_size(64)));
 typedef float v8 __attribute__((vector_size(32)));
 typedef int32_t v8i __attribute__((vector_size(32)));
 
+// Register tiles are sized for the target's registers. The code works in 16-float vectors
+// (v16): one register each with AVX-512 (32 registers), two with AVX/AVX2 and four with SSE/NEON
+// (16 registers). A tile of accumulators sized for AVX-512 spills on a CPU without it (measured on
+// an AVX2 CPU: the update ran at 15% of the matmul rate), so each tile below takes its shape from
+// these constants. The shape only changes which outputs are computed together, never the order in
+// which an output's terms are summed: every build gives the bits of the same arithmetic.
+#if defined(__AVX512F__)
+constexpr int kColumnGroup = 16;   // outputs per accumulator group of a lane-block layer
+constexpr int kTileRows = 6;       // rows of a dense register tile
+constexpr int kTileVectors = 4;    // v16 columns of a dense register tile (6 x 64 floats)
+constexpr int kDenseColumns = 8;   // outputs per group of the inference MLP, two lane blocks at once
+constexpr int kOuterA = 4, kOuterB = 4, kOuterB1 = 4;  // per-lane outer-product tiles
+constexpr char kInstructionSet[] = "AVX-512";
+#elif defined(__AVX__)
+constexpr int kColumnGroup = 4;
+constexpr int kTileRows = 6;
+constexpr int kTileVectors = 1;    // 6 x 16 floats: 12 of the 16 AVX registers
+constexpr int kDenseColumns = 2;
+constexpr int kOuterA = 2, kOuterB = 2, kOuterB1 = 1;
+#if defined(__AVX2__)
+constexpr char kInstructionSet[] = "AVX2";
+#else
+constexpr char kInstructionSet[] = "AVX";
+#endif
+#else
+constexpr int kColumnGroup = 2;
+constexpr int kTileRows = 3;
+constexpr int kTileVectors = 1;
+constexpr int kDenseColumns = 1;
+constexpr int kOuterA = 1, kOuterB = 2, kOuterB1 = 1;
+constexpr char kInstructionSet[] = "SSE/NEON (128-bit)";
+#endif
+constexpr int kTileColumns = 16 * kTileVectors;
+
 template <typename V> struct IntOf;
 template <> struct IntOf<v16> { using type = v16i; };
 template <> struct IntOf<v8> { using type = v8i; };
@@ -283,12 +317,15 @@ void LoadLanes(const float* obs, int n, LaneInput& in) {
 template <bool kRelu, int kIn>
 inline void EncodingLayer(const v16* h, const float* W, const float* B, v16* z) {
   static_assert(kE == 16 && kEA == 16, "both encoders output 16 floats");
-  for (int u = 0; u < 16; ++u) z[u] = Splat<v16>(B[u]);
-  for (int j = 0; j < kIn; ++j) {
-    const v16 hj = h[j];
-    for (int u = 0; u < 16; ++u) z[u] += hj * W[j * 16 + u];
+  for (int u0 = 0; u0 < 16; u0 += kColumnGroup) {
+    v16 acc[kColumnGroup];
+    for (int u = 0; u < kColumnGroup; ++u) acc[u] = Splat<v16>(B[u0 + u]);
+    for (int j = 0; j < kIn; ++j) {
+      const v16 hj = h[j];
+      for (int u = 0; u < kColumnGroup; ++u) acc[u] += hj * W[j * 16 + u0 + u];
+    }
+    for (int u = 0; u < kColumnGroup; ++u) z[u0 + u] = Activate<kRelu>(acc[u]);
   }
-  for (int u = 0; u < 16; ++u) z[u] = Activate<kRelu>(z[u]);
 }
 
 // One block of 16 object rows, one row per lane (x[k]: feature k of every row): the hidden
@@ -296,14 +333,14 @@ inline void EncodingLayer(const v16* h, const float* W, const float* B, v16* z) 
 template <bool kRelu>
 inline void ObjectRowLanes(const Weights& w, const v16* x, v16* h, v16* z) {
   const float *W1 = w.W1(), *B1 = w.B1();
-  for (int half = 0; half < 2; ++half) {
-    v16 acc[16];
-    for (int j = 0; j < 16; ++j) acc[j] = Splat<v16>(B1[16 * half + j]);
+  for (int j0 = 0; j0 < kH1; j0 += kColumnGroup) {
+    v16 acc[kColumnGroup];
+    for (int j = 0; j < kColumnGroup; ++j) acc[j] = Splat<v16>(B1[j0 + j]);
     for (int k = 0; k < kFeatures; ++k) {
       const v16 xk = x[k];
-      for (int j = 0; j < 16; ++j) acc[j] += xk * W1[k * kH1 + 16 * half + j];
+      for (int j = 0; j < kColumnGroup; ++j) acc[j] += xk * W1[k * kH1 + j0 + j];
     }
-    for (int j = 0; j < 16; ++j) h[16 * half + j] = Activate<kRelu>(acc[j]);
+    for (int j = 0; j < kColumnGroup; ++j) h[j0 + j] = Activate<kRelu>(acc[j]);
   }
   EncodingLayer<kRelu, kH1>(h, w.W2(), w.B2(), z);
 }
@@ -819,25 +856,25 @@ void ObjectRowsBackward(const Weights& w, const float* obs, const int32_t* src, 
     ObjectRowLanes<kRelu>(w, x[count], h[count], z);
     LoadTransposed(d_object + b0 * kE, n, kE, kE, dzin, kE);
     for (int u = 0; u < kE; ++u) dz[count][u] = dzin[u] * Slope<kRelu>(z[u]);
-    for (int half = 0; half < 2; ++half) {
-      v16 acc[16] = {};
+    for (int j0 = 0; j0 < kH1; j0 += kColumnGroup) {
+      v16 acc[kColumnGroup] = {};
       for (int u = 0; u < kE; ++u) {
         const v16 d = dz[count][u];
-        for (int j = 0; j < 16; ++j) acc[j] += d * W2[(16 * half + j) * kE + u];
+        for (int j = 0; j < kColumnGroup; ++j) acc[j] += d * W2[(j0 + j) * kE + u];
       }
-      for (int j = 0; j < 16; ++j) dh[count][16 * half + j] = acc[j] * Slope<kRelu>(h[count][16 * half + j]);
+      for (int j = 0; j < kColumnGroup; ++j) dh[count][j0 + j] = acc[j] * Slope<kRelu>(h[count][j0 + j]);
     }
     blocks[count] = count;
   }
   auto lg = std::make_unique<LaneGrads>();
   std::memset(lg.get(), 0, sizeof(LaneGrads));
   // W2 [j][u] += h[j] dz[u];  W1 [k][j] += x[k] dh[j];  biases.
-  for (int j0 = 0; j0 < kH1; j0 += 4)
-    for (int u0 = 0; u0 < kE; u0 += 4)
-      OuterTile<4, 4>(&lg->w2[j0][u0], kE, &h[0][0], kH1, j0, &dz[0][0], kE, u0, blocks, count);
+  for (int j0 = 0; j0 < kH1; j0 += kOuterA)
+    for (int u0 = 0; u0 < kE; u0 += kOuterB)
+      OuterTile<kOuterA, kOuterB>(&lg->w2[j0][u0], kE, &h[0][0], kH1, j0, &dz[0][0], kE, u0, blocks, count);
   for (int k0 = 0; k0 < kFeatures; k0 += 3)
-    for (int j0 = 0; j0 < kH1; j0 += 4)
-      OuterTile<3, 4>(&lg->w1[k0][j0], kH1, &x[0][0], kFeatures, k0, &dh[0][0], kH1, j0, blocks, count);
+    for (int j0 = 0; j0 < kH1; j0 += kOuterB1)
+      OuterTile<3, kOuterB1>(&lg->w1[k0][j0], kH1, &x[0][0], kFeatures, k0, &dh[0][0], kH1, j0, blocks, count);
   for (int i = 0; i < count; ++i) {
     for (int j = 0; j < kH1; ++j) lg->b1[j] += dh[i][j];
     for (int u = 0; u < kE; ++u) lg->b2[u] += dz[i][u];
@@ -868,9 +905,9 @@ void ActionTuplesBackward(const Weights& w, const float* obs, const int32_t* src
         dua[a][j] = acc * Slope<kRelu>(u[a][j]);
       }
     }
-    for (int j0 = 0; j0 < kHA; j0 += 4)
-      for (int v0 = 0; v0 < kEA; v0 += 4)
-        OuterTile<4, 4>(&lg->a2[j0][v0], kEA, &u[0][0], kHA, j0, &dza[0][0], kEA, v0, kAllSlots, kSlots);
+    for (int j0 = 0; j0 < kHA; j0 += kOuterA)
+      for (int v0 = 0; v0 < kEA; v0 += kOuterB)
+        OuterTile<kOuterA, kOuterB>(&lg->a2[j0][v0], kEA, &u[0][0], kHA, j0, &dza[0][0], kEA, v0, kAllSlots, kSlots);
     for (int a = 0; a < kSlots; ++a) {
       const v16 p0 = pts[2 * a], p1 = pts[2 * a + 1];
       for (int j = 0; j < kHA; ++j) {
@@ -1088,13 +1125,13 @@ ffi::Error EncodeBwd(ffi::ThreadPool pool, int64_t relu, ffi::Buffer<ffi::F32> o
 constexpr int kColumns = 16;             // the head is computed as 16 outputs (zero-padded)
 constexpr int64_t kInferenceChunk = 32;  // samples per work item
 
-// y[j] = act(b[j] + sum_k x[k] W[k][j]) for j < N (a multiple of 8), for two lane blocks a and b
+// y[j] = act(b[j] + sum_k x[k] W[k][j]) for j < N (a multiple of 16), for two lane blocks a and b
 // at once (32 samples): each weight, broadcast once, feeds both blocks, which halves the weight
 // traffic per multiply-add. W is [K, ldw] row-major.
 template <int kActivation>  // 0: none, 1: tanh, 2: relu
 void DenseLanes(const v16* xa, const v16* xb, int64_t K, const float* W, int64_t ldw, const float* b, int64_t N,
                 v16* ya, v16* yb) {
-  constexpr int kCols = 8;
+  constexpr int kCols = kDenseColumns;
   for (int64_t j0 = 0; j0 < N; j0 += kCols) {
     v16 acc_a[kCols], acc_b[kCols];
     for (int j = 0; j < kCols; ++j) acc_a[j] = acc_b[j] = Splat<v16>(b[j0 + j]);
@@ -1203,7 +1240,6 @@ ffi::Error TowerForward(ffi::ThreadPool pool, int64_t relu, ffi::Buffer<ffi::F32
 // in L2. Chunks of one group are summed in a fixed order (deterministic). Measured alone at
 // 4,096 x 256 by 4,096 x 256 on the 2-core machine: 2.1 ms against XLA's 3.4-3.6 ms.
 
-constexpr int kTileRows = 6;       // kernel rows of a register tile
 constexpr int kBlockRows = 128;    // samples per cache block
 constexpr int64_t kGradChunk = 2048;  // samples per work item (the last takes the remainder)
 
@@ -1265,8 +1301,8 @@ void AddBlockGrads(const float* xb, const float* gb, int64_t block, int64_t k, i
                    float* dk, float* db) {
   for (int64_t i0 = 0; i0 < k; i0 += kTileRows) {
     const int r = static_cast<int>(std::min<int64_t>(kTileRows, k - i0));
-    for (int64_t j0 = 0; j0 < n; j0 += 64) {
-      const int cv = static_cast<int>(std::min<int64_t>(64, n - j0) / 16);
+    for (int64_t j0 = 0; j0 < n; j0 += kTileColumns) {
+      const int cv = static_cast<int>(std::min<int64_t>(kTileColumns, n - j0) / 16);
       TileFor<GradTiles>(r, cv)(xb + i0, k, gb + j0, n, dk + i0 * n + j0, n, block, accumulate);
     }
   }
@@ -1410,8 +1446,8 @@ void TanhDenseBwdChunk(const float* x, const float* y, const float* g, const flo
     float* dxb = dx + m0 * k;
     for (int64_t i0 = 0; i0 < block; i0 += kTileRows) {
       const int r = static_cast<int>(std::min<int64_t>(kTileRows, block - i0));
-      for (int64_t j0 = 0; j0 < k; j0 += 64) {
-        const int cv = static_cast<int>(std::min<int64_t>(64, k - j0) / 16);
+      for (int64_t j0 = 0; j0 < k; j0 += kTileColumns) {
+        const int cv = static_cast<int>(std::min<int64_t>(kTileColumns, k - j0) / 16);
         TileFor<ProductTiles>(r, cv)(gp + i0 * n, n, wt + j0, k, dxb + i0 * k + j0, k, n);
       }
     }
@@ -1529,3 +1565,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(VsflTanhDenseBwd, TanhDenseBwd,
                                   .Ret<ffi::Buffer<ffi::F32>>()    // d x
                                   .Ret<ffi::Buffer<ffi::F32>>()    // d kernel
                                   .Ret<ffi::Buffer<ffi::F32>>());  // d bias
+
+// The vector instruction set this library was compiled for (what `vsfl bench` reports).
+extern "C" const char* VsflInstructionSet() { return kInstructionSet; }
