@@ -71,28 +71,25 @@ constexpr int kEA = 16;           // action encoder output width
 constexpr int kFeat = 2 * kE + kSlots * kEA;  // 144
 constexpr int64_t kChunk = 128;               // samples per work item
 
-typedef float v16 __attribute__((vector_size(64)));
-typedef int32_t v16i __attribute__((vector_size(64)));
-typedef float v8 __attribute__((vector_size(32)));
-typedef int32_t v8i __attribute__((vector_size(32)));
-
 // Register tiles are sized for the target's registers. The code works in 16-float vectors
 // (v16): one register each with AVX-512 (32 registers), two with AVX/AVX2 and four with SSE/NEON
-// (16 registers). A tile of accumulators sized for AVX-512 spills on a CPU without it (measured on
-// an AVX2 CPU: the update ran at 15% of the matmul rate), so each tile below takes its shape from
-// these constants. The shape only changes which outputs are computed together, never the order in
-// which an output's terms are summed: every build gives the bits of the same arithmetic.
+// (16 registers). A tile of accumulators sized for AVX-512 spills on a CPU without it, so each
+// tile below takes its shape from these constants. The shape only changes which outputs are
+// computed together, never the order in which an output's terms are summed: every build computes
+// the same arithmetic (and the AVX2 and AVX-512 builds, both with FMA, the same bits).
 #if defined(__AVX512F__)
+constexpr int kNative = 16;        // floats per SIMD register
 constexpr int kColumnGroup = 16;   // outputs per accumulator group of a lane-block layer
 constexpr int kTileRows = 6;       // rows of a dense register tile
-constexpr int kTileVectors = 4;    // v16 columns of a dense register tile (6 x 64 floats)
+constexpr int kTileVectors = 4;    // registers across a dense register tile (6 x 64 floats)
 constexpr int kDenseColumns = 8;   // outputs per group of the inference MLP, two lane blocks at once
 constexpr int kOuterA = 4, kOuterB = 4, kOuterB1 = 4;  // per-lane outer-product tiles
 constexpr char kInstructionSet[] = "AVX-512";
 #elif defined(__AVX__)
+constexpr int kNative = 8;
 constexpr int kColumnGroup = 4;
 constexpr int kTileRows = 6;
-constexpr int kTileVectors = 1;    // 6 x 16 floats: 12 of the 16 AVX registers
+constexpr int kTileVectors = 2;    // 6 x 16 floats: 12 of the 16 AVX registers
 constexpr int kDenseColumns = 2;
 constexpr int kOuterA = 2, kOuterB = 2, kOuterB1 = 1;
 #if defined(__AVX2__)
@@ -101,18 +98,110 @@ constexpr char kInstructionSet[] = "AVX2";
 constexpr char kInstructionSet[] = "AVX";
 #endif
 #else
+constexpr int kNative = 4;
 constexpr int kColumnGroup = 2;
-constexpr int kTileRows = 3;
-constexpr int kTileVectors = 1;
+constexpr int kTileRows = 6;
+constexpr int kTileVectors = 2;    // 6 x 8 floats: 12 of the 16 SSE registers
 constexpr int kDenseColumns = 1;
 constexpr int kOuterA = 1, kOuterB = 2, kOuterB1 = 1;
 constexpr char kInstructionSet[] = "SSE/NEON (128-bit)";
 #endif
-constexpr int kTileColumns = 16 * kTileVectors;
+constexpr int kTileColumns = kNative * kTileVectors;
 
-template <typename V> struct IntOf;
-template <> struct IntOf<v16> { using type = v16i; };
-template <> struct IntOf<v8> { using type = v8i; };
+// One SIMD register of floats (of int32 lanes).
+typedef float vn __attribute__((vector_size(kNative * sizeof(float))));
+typedef int32_t vni __attribute__((vector_size(kNative * sizeof(int32_t))));
+typedef float v8 __attribute__((vector_size(32)));  // storage of the 8-wide action encoder weights
+
+// One float in every lane of a register, as one broadcast instruction.
+inline vn BroadcastNative(float a) {
+  const vn v = {a};
+  return __builtin_shuffle(v, vni{});
+}
+
+#if defined(__AVX512F__)
+// 16 floats are one register: GCC's vector extension type, with its operators, ?: on masks and
+// __builtin_shuffle.
+typedef vn v16;
+typedef vni v16i;
+inline v16 Select(v16i mask, v16 a, v16 b) { return mask ? a : b; }
+inline bool Any(v16i mask) {
+  int32_t bits = 0;
+  for (int l = 0; l < 16; ++l) bits |= mask[l];
+  return bits != 0;
+}
+#else
+// 16 floats as kPack registers, every operator register by register. (A GCC vector type of 16
+// floats on a CPU with narrower registers is kept in memory and moved piecewise: with it, the
+// update ran at 15% of the matmul rate on an AVX2 CPU and the lane blocks several times slower.)
+constexpr int kPack = 16 / kNative;
+struct v16i {
+  vni r[kPack];
+};
+struct v16 {
+  vn r[kPack];
+  float operator[](int i) const { return r[i / kNative][i % kNative]; }
+  float& operator[](int i) { return reinterpret_cast<float*>(r)[i]; }
+};
+#define VSFL_V16_OPERATOR(op)                                                            \
+  inline v16 operator op(const v16& a, const v16& b) {                                   \
+    v16 c;                                                                               \
+    for (int i = 0; i < kPack; ++i) c.r[i] = a.r[i] op b.r[i];                           \
+    return c;                                                                            \
+  }                                                                                      \
+  inline v16 operator op(const v16& a, float b) {                                        \
+    v16 c;                                                                               \
+    for (int i = 0; i < kPack; ++i) c.r[i] = a.r[i] op b;                                \
+    return c;                                                                            \
+  }                                                                                      \
+  inline v16 operator op(float a, const v16& b) {                                        \
+    v16 c;                                                                               \
+    for (int i = 0; i < kPack; ++i) c.r[i] = a op b.r[i];                                \
+    return c;                                                                            \
+  }                                                                                      \
+  inline v16& operator op##=(v16 & a, const v16& b) {                                    \
+    for (int i = 0; i < kPack; ++i) a.r[i] = a.r[i] op b.r[i];                           \
+    return a;                                                                            \
+  }
+VSFL_V16_OPERATOR(+)
+VSFL_V16_OPERATOR(-)
+VSFL_V16_OPERATOR(*)
+VSFL_V16_OPERATOR(/)
+#undef VSFL_V16_OPERATOR
+#define VSFL_V16_COMPARISON(op)                                                          \
+  inline v16i operator op(const v16& a, const v16& b) {                                  \
+    v16i c;                                                                              \
+    for (int i = 0; i < kPack; ++i) c.r[i] = a.r[i] op b.r[i];                           \
+    return c;                                                                            \
+  }
+VSFL_V16_COMPARISON(>)
+VSFL_V16_COMPARISON(<)
+VSFL_V16_COMPARISON(==)
+VSFL_V16_COMPARISON(!=)
+#undef VSFL_V16_COMPARISON
+inline v16 operator-(const v16& a) {
+  v16 c;
+  for (int i = 0; i < kPack; ++i) c.r[i] = -a.r[i];
+  return c;
+}
+inline v16i& operator|=(v16i& a, const v16i& b) {
+  for (int i = 0; i < kPack; ++i) a.r[i] |= b.r[i];
+  return a;
+}
+inline v16 Select(const v16i& mask, const v16& a, const v16& b) {
+  v16 c;
+  for (int i = 0; i < kPack; ++i) c.r[i] = mask.r[i] ? a.r[i] : b.r[i];
+  return c;
+}
+inline bool Any(const v16i& mask) {
+  vni bits = mask.r[0];
+  for (int i = 1; i < kPack; ++i) bits |= mask.r[i];
+  int32_t any = 0;
+  for (int l = 0; l < kNative; ++l) any |= bits[l];
+  return any != 0;
+}
+inline vn Select(vni mask, vn a, vn b) { return mask ? a : b; }
+#endif
 
 template <typename V>
 inline V Load(const float* p) {
@@ -124,15 +213,21 @@ template <typename V>
 inline void Store(float* p, const V& v) {
   std::memcpy(p, &v, sizeof(V));
 }
-template <typename V>
-inline V Splat(float a) {
-  return V{} + a;
-}
-// One float in every lane, as one broadcast instruction (Splat's V{} + a also adds +0.0, which
-// costs an instruction and a register in an inner loop).
+// One float in every lane of a v16.
 inline v16 Broadcast(float a) {
-  const v16 v = {a};
-  return __builtin_shuffle(v, v16i{});
+#if defined(__AVX512F__)
+  return BroadcastNative(a);
+#else
+  v16 v;
+  for (int i = 0; i < kPack; ++i) v.r[i] = BroadcastNative(a);
+  return v;
+#endif
+}
+template <typename V>
+inline V Splat(float a);
+template <>
+inline v16 Splat<v16>(float a) {
+  return Broadcast(a);
 }
 
 // tanh(x) = x P(x^2) / Q(x^2) on |x| <= 9 (beyond, tanh rounds to +-1 in float32), with P of
@@ -142,8 +237,8 @@ inline v16 Broadcast(float a) {
 template <typename V>
 inline V Tanh(V x) {
   const V limit = Splat<V>(9.0f);
-  x = x > limit ? limit : x;
-  x = x < -limit ? -limit : x;
+  x = Select(x > limit, limit, x);
+  x = Select(x < -limit, -limit, x);
   const V s = x * x;
   V p = Splat<V>(-8.95379125e-14f);
   p = p * s + 5.45984383e-11f;
@@ -158,15 +253,15 @@ inline V Tanh(V x) {
   q = q * s + 1.0f;
   V t = x * p / q;
   const V one = Splat<V>(1.0f);
-  t = t > one ? one : t;
-  return t < -one ? -one : t;
+  t = Select(t > one, one, t);
+  return Select(t < -one, -one, t);
 }
 
 template <bool kRelu, typename V>
 inline V Activate(V x) {
   if constexpr (kRelu) {
     const V zero = {};
-    return x > zero ? x : zero;
+    return Select(x > zero, x, zero);
   } else {
     return Tanh(x);
   }
@@ -177,19 +272,13 @@ template <bool kRelu, typename V>
 inline V Slope(V y) {
   if constexpr (kRelu) {
     const V zero = {};
-    return y > zero ? Splat<V>(1.0f) : zero;
+    return Select(y > zero, Splat<V>(1.0f), zero);
   } else {
     return 1.0f - y * y;
   }
 }
 
-inline v16 Max(v16 a, v16 b) { return b > a ? b : a; }
-
-inline bool Any(v16i mask) {
-  int32_t bits = 0;
-  for (int l = 0; l < 16; ++l) bits |= mask[l];
-  return bits != 0;
-}
+inline v16 Max(v16 a, v16 b) { return Select(b > a, b, a); }
 
 // The weights of one group. The vector layout (w1[k] is input k's row of W1, 32 floats = 2
 // vectors) is also read as plain row-major float arrays by the lane-block code below.
@@ -237,28 +326,45 @@ void LoadWeights(const WeightPointers& p, int64_t g, Weights& w) {
 constexpr int kLanes = 16;
 constexpr int kPadded = 128;  // an observation padded to whole vectors
 
-// Swaps the off-diagonal s x s blocks of every 2s x 2s block of the 16 x 16 matrix m (rows are
-// vectors); rounds s = 8, 4, 2, 1 together transpose it.
+// Swaps the off-diagonal s x s blocks of every 2s x 2s block of the kNative x kNative matrix m
+// (rows are registers); rounds s = kNative / 2, ..., 2, 1 together transpose it.
 template <int s>
-inline void TransposeRound(v16* m) {
-  v16i lo, hi;
-  for (int l = 0; l < 16; ++l) {
-    lo[l] = (l & s) ? 16 + l - s : l;
-    hi[l] = (l & s) ? 16 + l : l + s;
+inline void TransposeRound(vn* m) {
+  vni lo, hi;
+  for (int l = 0; l < kNative; ++l) {
+    lo[l] = (l & s) ? kNative + l - s : l;
+    hi[l] = (l & s) ? kNative + l : l + s;
   }
-  for (int i = 0; i < 16; ++i) {
+  for (int i = 0; i < kNative; ++i) {
     if (i & s) continue;
-    const v16 a = m[i], b = m[i + s];
+    const vn a = m[i], b = m[i + s];
     m[i] = __builtin_shuffle(a, b, lo);
     m[i + s] = __builtin_shuffle(a, b, hi);
   }
 }
 
+template <int s>
+inline void TransposeRounds(vn* m) {
+  TransposeRound<s>(m);
+  if constexpr (s > 1) TransposeRounds<s / 2>(m);
+}
+
+// Transposes the 16 x 16 matrix m (rows are v16): each kNative x kNative block in registers,
+// the blocks then trading places.
 inline void Transpose16(v16* m) {
-  TransposeRound<8>(m);
-  TransposeRound<4>(m);
-  TransposeRound<2>(m);
-  TransposeRound<1>(m);
+#if defined(__AVX512F__)
+  TransposeRounds<8>(m);
+#else
+  v16 t[16];
+  for (int bi = 0; bi < kPack; ++bi)
+    for (int bj = 0; bj < kPack; ++bj) {
+      vn b[kNative];
+      for (int q = 0; q < kNative; ++q) b[q] = m[bi * kNative + q].r[bj];
+      TransposeRounds<kNative / 2>(b);
+      for (int q = 0; q < kNative; ++q) t[bj * kNative + q].r[bi] = b[q];
+    }
+  for (int i = 0; i < 16; ++i) m[i] = t[i];
+#endif
 }
 
 // rows x 16t.. of a [n][ld] block, transposed: out[c] = column 16t + c over the 16 rows (rows
@@ -374,13 +480,13 @@ void ForwardLanes(const Weights& w, const LaneInput& in, v16* feat) {
     ObjectRowLanes<kRelu>(w, in.x + r * kFeatures, h, z);
     const v16i p = in.present[r];
     for (int u = 0; u < kE; ++u) {
-      sum[u] += p ? z[u] : v16{};
-      mx[u] = p ? Max(mx[u], z[u]) : mx[u];
+      sum[u] += Select(p, z[u], v16{});
+      mx[u] = Select(p, Max(mx[u], z[u]), mx[u]);
     }
   }
   for (int u = 0; u < kE; ++u) {
     feat[u] = sum[u];
-    feat[kE + u] = in.has_rows ? mx[u] : v16{};
+    feat[kE + u] = Select(in.has_rows, mx[u], v16{});
   }
   ActionLanes<kRelu>(w, in.x + kActionsAt, nullptr, feat + 2 * kE);
 }
@@ -824,14 +930,14 @@ void GatherRowGradients(const DistinctRows& d, int64_t samples, const float* obj
     if (any) {
       v16 ties = {};
       for (int r = 0; r < kRows; ++r)
-        if (ids[r] >= 0) ties += Load<v16>(object_enc + static_cast<int64_t>(ids[r]) * kE) == mx ? one : zero;
-      const v16 dmax = Load<v16>(df + kE) / (ties > zero ? ties : one);
+        if (ids[r] >= 0) ties += Select(Load<v16>(object_enc + static_cast<int64_t>(ids[r]) * kE) == mx, one, zero);
+      const v16 dmax = Load<v16>(df + kE) / Select(ties > zero, ties, one);
       const v16 dsum = Load<v16>(df);
       for (int r = 0; r < kRows; ++r) {
         if (ids[r] < 0) continue;
         float* dz = d_object + static_cast<int64_t>(ids[r]) * kE;
         const v16 z = Load<v16>(object_enc + static_cast<int64_t>(ids[r]) * kE);
-        Store(dz, Load<v16>(dz) + (dsum + (z == mx ? dmax : zero)));
+        Store(dz, Load<v16>(dz) + (dsum + Select(z == mx, dmax, zero)));
       }
     }
     float* da = d_action + static_cast<int64_t>(d.action_id[s]) * kSlots * kEA;
@@ -1243,31 +1349,32 @@ ffi::Error TowerForward(ffi::ThreadPool pool, int64_t relu, ffi::Buffer<ffi::F32
 constexpr int kBlockRows = 128;    // samples per cache block
 constexpr int64_t kGradChunk = 2048;  // samples per work item (the last takes the remainder)
 
-// C[0..R, 0..16 CV) (+)= x[0..rows, 0..R)^T g[0..rows, 0..16 CV); x, g with leading dims ldx, ldg.
+// C[0..R, 0..kNative CV) (+)= x[0..rows, 0..R)^T g[0..rows, 0..kNative CV); x, g with leading
+// dims ldx, ldg.
 template <int R, int CV>
 void GradTile(const float* x, int64_t ldx, const float* g, int64_t ldg, float* c, int64_t ldc, int64_t rows,
               bool accumulate) {
-  v16 acc[R][CV];
+  vn acc[R][CV];
   for (int i = 0; i < R; ++i)
-    for (int v = 0; v < CV; ++v) acc[i][v] = accumulate ? Load<v16>(c + i * ldc + 16 * v) : v16{};
+    for (int v = 0; v < CV; ++v) acc[i][v] = accumulate ? Load<vn>(c + i * ldc + kNative * v) : vn{};
   for (int64_t m = 0; m < rows; ++m) {
     const float* gm = g + m * ldg;
-    v16 b[CV];
-    for (int v = 0; v < CV; ++v) b[v] = Load<v16>(gm + 16 * v);
+    vn b[CV];
+    for (int v = 0; v < CV; ++v) b[v] = Load<vn>(gm + kNative * v);
     const float* xm = x + m * ldx;
     for (int i = 0; i < R; ++i) {
-      const v16 a = Broadcast(xm[i]);
+      const vn a = BroadcastNative(xm[i]);
       for (int v = 0; v < CV; ++v) acc[i][v] += a * b[v];
     }
   }
   for (int i = 0; i < R; ++i)
-    for (int v = 0; v < CV; ++v) Store(c + i * ldc + 16 * v, acc[i][v]);
+    for (int v = 0; v < CV; ++v) Store(c + i * ldc + kNative * v, acc[i][v]);
 }
 
 using GradTileFn = void (*)(const float*, int64_t, const float*, int64_t, float*, int64_t, int64_t, bool);
 
-// The instantiation of a register-tile kernel for `rows` (1..6) rows and `cv` (1..4) vectors of
-// columns: Kernel::Fn<R, CV> names it.
+// The instantiation of a register-tile kernel for `rows` (1..6) rows and `cv` (1..4) registers
+// of columns: Kernel::Fn<R, CV> names it.
 template <typename Kernel, int R>
 auto TileFor(int cv) {
   switch (cv) {
@@ -1302,20 +1409,20 @@ void AddBlockGrads(const float* xb, const float* gb, int64_t block, int64_t k, i
   for (int64_t i0 = 0; i0 < k; i0 += kTileRows) {
     const int r = static_cast<int>(std::min<int64_t>(kTileRows, k - i0));
     for (int64_t j0 = 0; j0 < n; j0 += kTileColumns) {
-      const int cv = static_cast<int>(std::min<int64_t>(kTileColumns, n - j0) / 16);
+      const int cv = static_cast<int>(std::min<int64_t>(kTileColumns, n - j0) / kNative);
       TileFor<GradTiles>(r, cv)(xb + i0, k, gb + j0, n, dk + i0 * n + j0, n, block, accumulate);
     }
   }
-  for (int64_t j = 0; j < n; j += 16) {
-    v16 sum = Load<v16>(db + j);
-    for (int64_t m = 0; m < block; ++m) sum += Load<v16>(gb + m * n + j);
+  for (int64_t j = 0; j < n; j += kNative) {
+    vn sum = Load<vn>(db + j);
+    for (int64_t m = 0; m < block; ++m) sum += Load<vn>(gb + m * n + j);
     Store(db + j, sum);
   }
 }
 
 // dk [K, N] = x^T g and db [N] = column sums of g over `rows` samples (overwritten).
 void DenseGradsChunk(const float* x, const float* g, int64_t rows, int64_t k, int64_t n, float* dk, float* db) {
-  for (int64_t j = 0; j < n; j += 16) Store(db + j, v16{});
+  for (int64_t j = 0; j < n; j += kNative) Store(db + j, vn{});
   for (int64_t m0 = 0; m0 < rows; m0 += kBlockRows) {
     const int64_t block = std::min<int64_t>(kBlockRows, rows - m0);
     const float* xb = x + m0 * k;
@@ -1366,8 +1473,8 @@ void SumOverSampleChunks(ffi::ThreadPool& pool, int64_t groups, int64_t samples,
       float *pk, *pb, *ok, *ob;
       partial(grp, c, &pk, &pb);
       partial(grp, 0, &ok, &ob);
-      for (int64_t i = 0; i < k * n; i += 16) Store(ok + i, Load<v16>(ok + i) + Load<v16>(pk + i));
-      for (int64_t j = 0; j < n; j += 16) Store(ob + j, Load<v16>(ob + j) + Load<v16>(pb + j));
+      for (int64_t i = 0; i < k * n; i += kNative) Store(ok + i, Load<vn>(ok + i) + Load<vn>(pk + i));
+      for (int64_t j = 0; j < n; j += kNative) Store(ob + j, Load<vn>(ob + j) + Load<vn>(pb + j));
     }
   }
 }
@@ -1397,22 +1504,23 @@ ffi::Error DenseGrads(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer
 // gradients (as DenseGrads) and the input gradient dx = gp @ kernel^T, so neither gp nor a
 // second read of g goes through memory.
 
-// c[0..R, 0..16 CV) = a[0..R, 0..n) @ b[0..n, 0..16 CV); a, b, c with leading dims lda, ldb, ldc.
+// c[0..R, 0..kNative CV) = a[0..R, 0..n) @ b[0..n, 0..kNative CV); a, b, c with leading dims
+// lda, ldb, ldc.
 template <int R, int CV>
 void ProductTile(const float* a, int64_t lda, const float* b, int64_t ldb, float* c, int64_t ldc, int64_t n) {
-  v16 acc[R][CV];
+  vn acc[R][CV];
   for (int i = 0; i < R; ++i)
-    for (int v = 0; v < CV; ++v) acc[i][v] = v16{};
+    for (int v = 0; v < CV; ++v) acc[i][v] = vn{};
   for (int64_t k = 0; k < n; ++k) {
-    v16 bk[CV];
-    for (int v = 0; v < CV; ++v) bk[v] = Load<v16>(b + k * ldb + 16 * v);
+    vn bk[CV];
+    for (int v = 0; v < CV; ++v) bk[v] = Load<vn>(b + k * ldb + kNative * v);
     for (int i = 0; i < R; ++i) {
-      const v16 ai = Broadcast(a[i * lda + k]);
+      const vn ai = BroadcastNative(a[i * lda + k]);
       for (int v = 0; v < CV; ++v) acc[i][v] += ai * bk[v];
     }
   }
   for (int i = 0; i < R; ++i)
-    for (int v = 0; v < CV; ++v) Store(c + i * ldc + 16 * v, acc[i][v]);
+    for (int v = 0; v < CV; ++v) Store(c + i * ldc + kNative * v, acc[i][v]);
 }
 
 using ProductTileFn = void (*)(const float*, int64_t, const float*, int64_t, float*, int64_t, int64_t);
@@ -1429,16 +1537,16 @@ void TanhDenseBwdChunk(const float* x, const float* y, const float* g, const flo
   thread_local std::vector<float> gp_buffer;
   if (gp_buffer.size() < static_cast<size_t>(kBlockRows * n)) gp_buffer.resize(kBlockRows * n);
   float* gp = gp_buffer.data();
-  const v16 one = Splat<v16>(1.0f);
-  for (int64_t j = 0; j < n; j += 16) Store(db + j, v16{});
+  const vn one = BroadcastNative(1.0f);
+  for (int64_t j = 0; j < n; j += kNative) Store(db + j, vn{});
   for (int64_t m0 = 0; m0 < rows; m0 += kBlockRows) {
     const int64_t block = std::min<int64_t>(kBlockRows, rows - m0);
     for (int64_t m = 0; m < block; ++m) {
       const float* ym = y + (m0 + m) * n;
       const float* gm = g + (m0 + m) * n;
-      for (int64_t j = 0; j < n; j += 16) {
-        const v16 yv = Load<v16>(ym + j);
-        Store(gp + m * n + j, Load<v16>(gm + j) * (one - yv * yv));
+      for (int64_t j = 0; j < n; j += kNative) {
+        const vn yv = Load<vn>(ym + j);
+        Store(gp + m * n + j, Load<vn>(gm + j) * (one - yv * yv));
       }
     }
     const float* xb = x + m0 * k;
@@ -1447,7 +1555,7 @@ void TanhDenseBwdChunk(const float* x, const float* y, const float* g, const flo
     for (int64_t i0 = 0; i0 < block; i0 += kTileRows) {
       const int r = static_cast<int>(std::min<int64_t>(kTileRows, block - i0));
       for (int64_t j0 = 0; j0 < k; j0 += kTileColumns) {
-        const int cv = static_cast<int>(std::min<int64_t>(kTileColumns, k - j0) / 16);
+        const int cv = static_cast<int>(std::min<int64_t>(kTileColumns, k - j0) / kNative);
         TileFor<ProductTiles>(r, cv)(gp + i0 * n, n, wt + j0, k, dxb + i0 * k + j0, k, n);
       }
     }
