@@ -239,6 +239,31 @@ def test_bad_arguments_are_one_line_and_exit_2(env, tmp_path):
         assert expected in err[0], (args, err[0])
 
 
+def test_train_pool_with_a_number_python_cannot_read_is_one_line(env, tmp_path):
+    """A pool line holds a level: a 400-digit integer (OverflowError in float()), a 5000-digit one
+    (past Python's int-digit limit), NaN or nesting past the limit is one line naming the
+    file, line and field, exit 2."""
+    good = json.dumps({"attempt": 0, "status": "accepted", "level": FALLS.to_dict(), "level_hash": FALLS.stable_hash()})
+    second = json.dumps({"attempt": 1, "status": "accepted", "level": STUCK.to_dict(), "level_hash": STUCK.stable_hash()})
+    assert '"ball": [[300.0, 480.0, 10.0]]' in second
+    cases = {
+        "digits400": (second.replace("480.0", "4" * 400), ":2: level.ball[0][1]: number out of range"),
+        "digits5000": (second.replace("480.0", "4" * 5000), ":2: level.ball[0][1]: number out of range"),
+        "nan": (second.replace("480.0", "NaN"), ":2: level.ball[0][1]: NaN is not a finite number"),
+        "deep": (second.replace('"attempt": 1', '"x": ' + "[" * 100_000 + "]" * 100_000 + ', "attempt": 1'),
+                 ":2: not a JSON record (nested deeper than 64"),
+    }
+    commands = []
+    for name, (line, _) in cases.items():
+        (tmp_path / f"{name}.jsonl").write_text(good + "\n" + line + "\n")
+        commands.append(["train", "--method", "v-uniform", "--preset", "tiny", "--pool", tmp_path / f"{name}.jsonl",
+                         "--eval-suites", "none", "--out", tmp_path / f"run-{name}"])
+    for (name, (_, needle)), result in zip(cases.items(), run_all(env, commands)):
+        err = result.stderr.strip().splitlines()
+        assert result.returncode == 2 and "Traceback" not in result.stderr, (name, result.stderr[-2000:])
+        assert len(err) == 1 and err[0].startswith(f"vsfl: error: {tmp_path / name}.jsonl{needle}"), (name, err)
+
+
 def test_demo_solves_trains_v_sfl_on_the_default_pool_evaluates_and_plots(env, tmp_path):
     """The README's main job (`make demo` runs it with the cpu preset), here on the tiny preset:
     the plan, a finished V-SFL run on the shipped pool evaluated on every present suite, the

@@ -98,8 +98,31 @@ BAD_FILES: dict[str, tuple[object, str]] = {
     ),
     "not_finite": (
         '{"block": [[[NaN, 1], [2, 3]]], "ball": [[5, 6, 7]], "eli": [0, 0], "dynamic": [0, 1]}',
-        "block[0][0][0]: nan is not a finite number",
+        "block[0][0][0]: NaN is not a finite number",
     ),
+    # --- numbers a float cannot hold, refused by the reader (vsfl.game.jsonfile)
+    "huge_int": (
+        '{"block": [[[1, ' + "9" * 400 + '], [2, 3]]], "ball": [[5, 6, 7]], "eli": [0, 0], "dynamic": [0, 1]}',
+        "block[0][0][1]: number out of range",
+    ),
+    "huger_int": (  # beyond Python's 4300-digit int limit
+        '{"block": [[[1, 2], [2, 3]]], "ball": [[5, 6, -' + "1" * 5000 + ']], "eli": [0, 0], "dynamic": [0, 1]}',
+        "ball[0][2]: number out of range",
+    ),
+    "huge_float": (
+        '{"block": [[[1, 2], [2, 3]]], "ball": [[1e400, 6, 7]], "eli": [0, 0], "dynamic": [0, 1]}',
+        "ball[0][0]: number out of range",
+    ),
+    "infinity": (
+        '{"block": [[[1, 2], [2, 3]]], "ball": [[5, -Infinity, 7]], "eli": [0, 0], "dynamic": [0, 1]}',
+        "ball[0][1]: -Infinity is not a finite number",
+    ),
+    "huge_flag": ('{"block": [[[1, 2], [2, 3]]], "ball": [[5, 6, 7]], "eli": [0, ' + "1" * 400 + "]}",
+                  "eli[1]: number out of range"),
+    "huge_joint": (with_changes(joint=[[0, 10**400]]), "joint[0][1]: number out of range"),
+    # --- nesting that would exhaust Python's recursion limit
+    "deep": ("[" * 100_000 + "]" * 100_000, "json: nested deeper than 64"),
+    "deep_object": ('{"block": ' + '{"a": ' * 100_000 + "1" + "}" * 100_001, "json: nested deeper than 64"),
     "zero_length": (replace_block(4, [[500.0, 300.0], [500.0, 300.0]]), "block[4]: both end points are the same"),
     "ball_outside": (with_changes(ball=[[120.0, 601.0, 20.0]]), "ball[0][1]: 601 is outside the world"),
     "ball_radius_zero": (with_changes(ball=[[120.0, 120.0, 0.0]]), "ball[0][2]: radius must be > 0, got 0"),
@@ -122,6 +145,11 @@ BAD_FILES: dict[str, tuple[object, str]] = {
 }
 
 
+ENCODED = {"utf16": "utf-16", "utf16_no_bom": "utf-16-le", "utf32": "utf-32"}
+"""The template level in encodings other than UTF-8: refused, naming the file."""
+ENCODED_NEEDLES = {"utf16": "file: UTF-16 text", "utf16_no_bom": "file: NUL byte", "utf32": "file: UTF-32 text"}
+
+
 @pytest.fixture(scope="module")
 def bad_files(tmp_path_factory) -> dict[str, Path]:
     folder = tmp_path_factory.mktemp("bad_levels")
@@ -132,6 +160,9 @@ def bad_files(tmp_path_factory) -> dict[str, Path]:
         paths[name] = path
     (folder / "latin1.json").write_bytes('{"block": "é"}'.encode("latin-1"))
     paths["latin1"] = folder / "latin1.json"
+    for name, encoding in ENCODED.items():
+        (folder / f"{name}.json").write_bytes(json.dumps(template_dict()).encode(encoding))
+        paths[name] = folder / f"{name}.json"
     paths["missing"] = folder / "missing.json"
     (folder / "a_folder.json").mkdir()
     paths["a_folder"] = folder / "a_folder.json"
@@ -157,6 +188,7 @@ def test_validate_good_files_exit_0(good_file, tmp_path):
 
 def test_validate_names_every_problem_with_its_field(bad_files, good_file):
     expected = {name: needle for name, (_, needle) in BAD_FILES.items()}
+    expected.update(ENCODED_NEEDLES)
     expected.update(
         {
             "latin1": "file: not UTF-8 text",
@@ -180,6 +212,14 @@ def test_validate_names_every_problem_with_its_field(bad_files, good_file):
         for problem in problems:  # "<field>: <what is wrong>", one line each
             field, _, message = problem.partition(": ")
             assert field and message and " " not in field, problem
+
+
+def test_validate_accepts_a_utf8_bom(tmp_path):
+    path = tmp_path / "bom.json"
+    path.write_bytes(b"\xef\xbb\xbf" + template().to_json().encode())
+    result = run("validate", path)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert result.stdout.strip() == f"{path}: ok"
 
 
 def test_validate_lists_each_problem_of_a_file_on_its_own_line(tmp_path):
@@ -243,6 +283,11 @@ def test_render_size_and_default_output(good_file, tmp_path):
         ("outside_world", "block[2][1][0]: 650 is outside the world"),
         ("eliminable_ball", "eli[8]: ball 0 cannot be eliminable"),
         ("a_folder", "file: is a directory"),
+        ("huge_int", "block[0][0][1]: number out of range"),
+        ("huger_int", "ball[0][2]: number out of range"),
+        ("infinity", "ball[0][1]: -Infinity is not a finite number"),
+        ("deep", "json: nested deeper than 64"),
+        ("utf16", "file: UTF-16 text"),
     ],
 )
 def test_render_bad_level_is_one_line_and_exit_2(bad_files, tmp_path, name, needle):

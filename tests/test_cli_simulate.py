@@ -51,8 +51,15 @@ def test_simulate_plans_file_keeps_order_and_nulls_after_solving(level_file, tmp
         ("[[0.5, 3]]", "block 3 is fixed"),
         ("[[-0.1, 1]]", "negative"),
         ("[[0.5]]", "expected [time_s, block_index]"),
-        ("[[0.5, 1]", "not valid JSON"),
+        ("[[0.5, 1]", "--plan: json: Expecting ',' delimiter at line 1 column 10"),
         ('{"a": 1}', "expected a list"),
+        # numbers a float cannot hold and nesting past the limit: refused by the one reader
+        ("[[0.5, " + "9" * 400 + "]]", "--plan: [0][1]: number out of range"),
+        ("[[" + "1" * 5000 + ", 1]]", "--plan: [0][0]: number out of range"),
+        ("[[1e400, 1]]", "--plan: [0][0]: number out of range"),
+        ("[[NaN, 1]]", "--plan: [0][0]: NaN is not a finite number"),
+        ("[[0.5, Infinity]]", "--plan: [0][1]: Infinity is not a finite number"),
+        ("[" * 100_000, "--plan: json: nested deeper than 64"),  # (an argument holds at most 128 KiB)
     ],
 )
 def test_simulate_rejects_bad_plans_with_one_line(level_file, plan, message):
@@ -64,7 +71,7 @@ def test_simulate_rejects_bad_plans_with_one_line(level_file, plan, message):
 
 def test_simulate_bad_files(tmp_path):
     out = run("simulate", str(tmp_path / "missing.json"), "--plan", "[]")
-    assert out.returncode == 2 and "no such level file" in out.stderr
+    assert out.returncode == 2 and "missing.json: file: no such file" in out.stderr
     bad = tmp_path / "bad.json"
     bad.write_text('{"block": [], "ball": [[100, 100, -1]], "eli": [0], "dynamic": [1]}')
     out = run("simulate", str(bad), "--plan", "[]")
@@ -87,3 +94,62 @@ def test_demo_finds_a_plan_and_writes_png_gif_json(tmp_path):
     assert len(report["plan"]) == 2  # the template needs both clicks
     for name in ("hole_hard.png", "hole_hard_solution.gif", "hole_hard_solution.json"):
         assert (tmp_path / name).stat().st_size > 0
+
+
+def _one_line_error(out) -> str:
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "Traceback" not in out.stderr
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1, out.stderr
+    return lines[0]
+
+
+BAD_LEVELS = {
+    "huge_int": (('{"block": [[[1, ' + "9" * 400 + '], [2, 3]]], "ball": [[5, 6, 7]], "eli": [0, 0]}').encode(),
+                 "block[0][0][1]: number out of range"),
+    "nan": (b'{"block": [[[1, 2], [2, 3]]], "ball": [[NaN, 6, 7]], "eli": [0, 0]}',
+            "ball[0][0]: NaN is not a finite number"),
+    "deep": (b"[" * 100_000 + b"]" * 100_000, "json: nested deeper than 64"),
+    "utf16": (template().to_json().encode("utf-16"), "file: UTF-16 text"),
+    "latin1": ('{"block": "\u00e9"}'.encode("latin-1"), "file: not UTF-8 text (byte 11)"),
+}
+
+
+@pytest.mark.parametrize("command", ["simulate", "solve"])
+@pytest.mark.parametrize("name", sorted(BAD_LEVELS))
+def test_simulate_and_solve_read_level_files_like_validate(tmp_path, command, name):
+    content, needle = BAD_LEVELS[name]
+    path = tmp_path / f"{name}.json"
+    path.write_bytes(content)
+    extra = ["--plan", "[]"] if command == "simulate" else ["-o", str(tmp_path / "out")]
+    line = _one_line_error(run(command, str(path), *extra))
+    assert line.startswith(f"vsfl: error: {path}: {needle}"), line
+    validate = run("validate", str(path))  # the same reader, the same words
+    assert validate.returncode == 1 and validate.stdout.startswith(f"{path}: {needle}")
+
+
+def test_simulate_accepts_a_utf8_bom_in_level_and_plans_files(tmp_path):
+    level = tmp_path / "bom.json"
+    level.write_bytes(b"\xef\xbb\xbf" + template().to_json().encode())
+    plans = tmp_path / "plans.json"
+    plans.write_bytes(b"\xef\xbb\xbf" + json.dumps([[[0.5, 1], [3.3, 0]]]).encode())
+    out = run("simulate", str(level), "--plans", str(plans), "--backend", "pymunk")
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)[0]["solved"] is True
+
+
+@pytest.mark.parametrize(
+    "content, needle",
+    [
+        (json.dumps([[[0.5, 1]]]).encode("utf-16"), "file: UTF-16 text"),
+        (b"[[[0.5, 1]]" + b"[" * 100_000, "json: nested deeper than 64"),
+        (b"[[[0.5, 1e999]]]", "[0][0][1]: number out of range"),
+        (b"\xff[]", "file: not UTF-8 text (byte 0)"),
+    ],
+    ids=["utf16", "deep", "huge_float", "latin1"],
+)
+def test_simulate_bad_plans_file_is_one_line(level_file, tmp_path, content, needle):
+    plans = tmp_path / "plans.json"
+    plans.write_bytes(content)
+    line = _one_line_error(run("simulate", str(level_file), "--plans", str(plans)))
+    assert line.startswith(f"vsfl: error: {plans}: {needle}"), line

@@ -126,7 +126,7 @@ def test_unreadable_structures_raise_one_line_format_errors(data, field):
 def test_json_syntax_error_and_missing_file(tmp_path):
     with pytest.raises(LevelFormatError, match="json: .* line 1 column"):
         Level.from_json("{not json")
-    with pytest.raises(FileNotFoundError, match="no such level file"):
+    with pytest.raises(LevelFormatError, match=r"missing\.json: file: no such file"):
         Level.load(tmp_path / "missing.json")
 
 

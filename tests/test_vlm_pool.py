@@ -120,3 +120,55 @@ def test_pool_and_log_must_differ(tmp_path):
 def test_accepted_record_needs_a_hash(tmp_path):
     with PoolWriter(tmp_path / "p.jsonl") as writer, pytest.raises(ValueError):
         writer.add({"attempt": 0, "status": "accepted", "level": template().to_dict()})
+
+
+# ------------------------------------------------------------------ reading lines (vsfl.game.jsonfile)
+def _pool_with_second_line(tmp_path, line: bytes):
+    pool = tmp_path / "p.jsonl"
+    pool.write_bytes(json.dumps(accepted(0, 130)).encode() + b"\n" + line + b"\n")
+    return pool
+
+
+@pytest.mark.parametrize(
+    "replace, needle",
+    [
+        (("120.0", "1" + "0" * 400), r"p\.jsonl:2: level\.ball\[0\]\[1\]: number out of range"),
+        (("120.0", "1" * 5000), r"p\.jsonl:2: level\.ball\[0\]\[1\]: number out of range"),
+        (("120.0", "1e400"), r"p\.jsonl:2: level\.ball\[0\]\[1\]: number out of range"),
+        (("120.0", "NaN"), r"p\.jsonl:2: level\.ball\[0\]\[1\]: NaN is not a finite number"),
+        (('"level":', '"deep": ' + "[" * 100_000 + "]" * 100_000 + ', "level":'), r"p\.jsonl:2: not a JSON record \(nested deeper"),
+    ],
+    ids=["400_digits", "5000_digits", "1e400", "nan", "deep"],
+)
+def test_a_record_python_cannot_read_is_one_line(tmp_path, replace, needle):
+    line = json.dumps(accepted(1, 120.5)).replace("120.5", "7").replace(" ", "")
+    old, new = replace
+    assert old in line
+    pool = _pool_with_second_line(tmp_path, line.replace(old, new, 1).encode())
+    with pytest.raises(UserError, match=needle) as info:
+        load_pool(pool)
+    assert "\n" not in str(info.value)
+
+
+def test_pool_lines_must_be_utf8(tmp_path):
+    pool = _pool_with_second_line(tmp_path, json.dumps(accepted(1, 140)).replace("test", "t\u00e9st").encode("latin-1"))
+    with pytest.raises(UserError, match=r"p\.jsonl:2: file: not UTF-8 text"):
+        load_pool(pool)
+    pool.write_bytes((json.dumps(accepted(0, 130)) + "\n").encode("utf-16"))
+    with pytest.raises(UserError, match=r"p\.jsonl:1: file: UTF-16 text"):
+        load_pool(pool)
+
+
+def test_a_utf8_bom_before_the_first_record_is_accepted(tmp_path):
+    pool = tmp_path / "p.jsonl"
+    pool.write_bytes(b"\xef\xbb\xbf" + json.dumps(accepted(0, 130)).encode() + b"\n")
+    assert [lv.balls[0][0] for lv in load_pool(pool)] == [130.0]
+
+
+def test_writer_writes_standard_json_only(tmp_path):
+    pool = tmp_path / "p.jsonl"
+    with PoolWriter(pool) as writer:
+        writer.add(dict(accepted(0, 130), temperature=float("nan"), cost_usd=float("inf")))
+    assert b"NaN" not in pool.read_bytes() and b"Infinity" not in pool.read_bytes()
+    (record,) = read_records(pool)  # it reads back
+    assert record["temperature"] is None and record["cost_usd"] is None

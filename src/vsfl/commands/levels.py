@@ -24,41 +24,17 @@ VALIDATE_FAILED = 1
 
 
 def read_level(path: Path) -> Level:
-    """Read a level file without validating it.
+    """Read a level file without validating it (`Level.load`, i.e. `vsfl.game.jsonfile`).
 
     Raises `UserError` whose message is ``"<path>: <field>: <what is wrong>"``: the field is
-    ``file`` when the file cannot be read, ``json`` when it is not JSON (with line and column),
-    else the level field that has the wrong type or structure.
+    ``file`` when the file cannot be read (missing, a folder, not UTF-8), ``json`` when it is not
+    JSON (with line and column) or nested too deeply, else the level field that has the wrong
+    type or structure, or a number out of range.
     """
-    return _parse(path, _read_text(path))
-
-
-def _read_text(path: Path) -> str:
     try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise UserError(f"{path}: file: no such file") from None
-    except IsADirectoryError:
-        raise UserError(f"{path}: file: is a directory, not a level file") from None
-    except OSError as exc:
-        raise UserError(f"{path}: file: cannot be read ({exc.strerror or exc})") from None
-    try:
-        return data.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        raise UserError(f"{path}: file: not UTF-8 text (byte {exc.start})") from None
-
-
-def _parse(path: Path, text: str) -> Level:
-    try:
-        return Level.from_json(text)
+        return Level.load(path)
     except LevelFormatError as exc:
-        raise UserError(f"{path}: {exc}") from None
-    except RecursionError:
-        raise UserError(f"{path}: json: nested too deeply to be a level") from None
-    except (TypeError, ValueError, IndexError, KeyError, AttributeError) as exc:
-        # The parser should name every structural problem itself; this keeps a parser gap
-        # from ever showing the user a traceback.
-        raise UserError(f"{path}: level: cannot be read ({type(exc).__name__}: {exc})") from None
+        raise UserError(str(exc)) from None
 
 
 def level_problems(path: Path) -> list[str]:

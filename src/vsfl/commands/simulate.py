@@ -16,13 +16,6 @@ class Backend(str, Enum):
     pymunk = "pymunk"
 
 
-def _read_json(text: str, what: str):
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{what}: not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
-
-
 def simulate(
     level_path: Path = typer.Argument(..., metavar="LEVEL.json", help="Level file (I-PHYRE config JSON)."),
     plan: str = typer.Option(None, "--plan", help="JSON list of [time_s, block_index] clicks."),
@@ -34,6 +27,7 @@ def simulate(
     A click at time_s is applied on physics frame round(time_s * 60), before that frame is
     stepped; block_index indexes the level's `block` list.
     """
+    from vsfl.game import jsonfile
     from vsfl.game.level import Level
     from vsfl.game.plans import simulate_plan_pymunk, simulate_plans_jax
 
@@ -41,13 +35,11 @@ def simulate(
         raise UserError("give exactly one of --plan and --plans")
     level = Level.load(level_path).check(str(level_path))
     if plans is not None:
-        if not plans.is_file():
-            raise UserError(f"{plans}: no such plans file")
-        plan_list = _read_json(plans.read_text(), str(plans))
+        plan_list = jsonfile.read_json(plans)
         if not isinstance(plan_list, list):
             raise UserError(f"{plans}: expected a JSON list of plans")
     else:
-        plan_list = [_read_json(plan, "--plan")]
+        plan_list = [jsonfile.parse(plan, "--plan")]
     if backend is Backend.jax:
         results = simulate_plans_jax(level, plan_list)
     else:

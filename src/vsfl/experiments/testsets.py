@@ -23,6 +23,7 @@ from importlib import resources
 from pathlib import Path
 
 from vsfl.errors import UserError
+from vsfl.game import jsonfile
 from vsfl.game.level import Level
 from vsfl.game.level_arrays import LevelArrays, UnsupportedLevel, from_level, stack
 
@@ -105,9 +106,9 @@ def load_level_set(spec: str) -> LevelSet:
 
         if path.suffix == ".json":
             try:
-                data = json.loads(path.read_text())
-            except (json.JSONDecodeError, UnicodeDecodeError):
-                data = None
+                data = jsonfile.read_json(path)
+            except UserError:
+                data = None  # load_levels below reads it again and names the problem
             if isinstance(data, dict) and data.get("format", "").startswith("vsfl-suite") and data.get("suite"):
                 named = load_suite(str(path))
                 return level_set(str(data["suite"]), named)
@@ -178,9 +179,9 @@ def write_levels(path: Path, level_set_: LevelSet) -> None:
 
 def read_levels(path: Path) -> LevelSet:
     """The set written by `write_levels`."""
+    data = jsonfile.read_json(path)
     try:
-        data = json.loads(Path(path).read_text())
         named = [(entry["name"], Level.from_dict(entry["level"]).check()) for entry in data["levels"]]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError) as exc:
         raise UserError(f"{path}: not a level snapshot ({type(exc).__name__}: {exc})") from None
     return level_set(str(data.get("name", Path(path).stem)), named)

@@ -68,18 +68,28 @@ class InvalidLevel(ValueError):
 
 def _number(value: Any, field: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise LevelFormatError(f"{field}: expected a number, got {type(value).__name__} {value!r}")
-    return float(value)
+        raise LevelFormatError(f"{field}: expected a number, got {type(value).__name__} {_short_repr(value)}")
+    try:
+        return float(value)
+    except OverflowError:  # an int beyond the largest float
+        raise LevelFormatError(f"{field}: number out of range") from None
+
+
+def _short_repr(value: Any, limit: int = 40) -> str:
+    text = repr(value) if not isinstance(value, int) or value.bit_length() < 128 else "(a huge integer)"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _flag(value: Any, field: str) -> int:
     if isinstance(value, bool):
         return int(value)
-    if isinstance(value, (int, float)) and float(value) in (0.0, 1.0):
+    if isinstance(value, int):
+        if value.bit_length() > 64:
+            raise LevelFormatError(f"{field}: expected 0 or 1, got a huge integer")
+        return value  # kept as read so that validation can name a bad value
+    if isinstance(value, float) and math.isfinite(value) and value.is_integer():
         return int(value)
-    if isinstance(value, (int, float)) and math.isfinite(value) and float(value).is_integer():
-        return int(value)  # kept as read so that validation can name the bad value
-    raise LevelFormatError(f"{field}: expected 0 or 1, got {type(value).__name__} {value!r}")
+    raise LevelFormatError(f"{field}: expected 0 or 1, got {type(value).__name__} {_short_repr(value)}")
 
 
 def _sequence(value: Any, field: str, length: int | None = None) -> Sequence[Any]:
@@ -181,21 +191,41 @@ class Level:
         return cls(tuple(blocks), tuple(balls), tuple(eli), tuple(dynamic), joints, springs)
 
     @classmethod
-    def from_json(cls, text: str) -> Level:
-        """Parse JSON text; a syntax error becomes a one-line `LevelFormatError`."""
+    def from_json(cls, text: str | bytes, source: str | None = None) -> Level:
+        """Parse JSON text (or the bytes of a file) with `vsfl.game.jsonfile`: any problem is a
+        one-line `LevelFormatError`, ``"[<source>: ]<field>: <what is wrong>"``."""
+        from vsfl.game import jsonfile
+
+        prefix = f"{source}: " if source else ""
         try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise LevelFormatError(f"json: {exc.msg} at line {exc.lineno} column {exc.colno}") from None
-        return cls.from_dict(data)
+            if isinstance(text, bytes):
+                text = jsonfile.decode(text)
+            data = jsonfile.parse(text)
+        except jsonfile.JsonInputError as exc:
+            raise LevelFormatError(prefix + str(exc)) from None
+        try:
+            return cls.from_dict(data)
+        except LevelFormatError as exc:
+            raise LevelFormatError(prefix + str(exc)) from None
+        except (TypeError, ValueError, IndexError, KeyError, AttributeError) as exc:
+            # from_dict should name every structural problem itself; this keeps a gap in it
+            # from ever showing the user a traceback.
+            raise LevelFormatError(f"{prefix}level: cannot be read ({type(exc).__name__}: {exc})") from None
 
     @classmethod
     def load(cls, path: str | Path) -> Level:
-        """Read a level file. A missing file raises FileNotFoundError with a one-line message."""
+        """Read a level file (`vsfl.game.jsonfile`: UTF-8 with or without a BOM, bounded
+        nesting, finite numbers). Every problem, a missing file included, is a one-line
+        `LevelFormatError` ``"<path>: <field>: <what is wrong>"`` (field ``file`` when the file
+        cannot be read, ``json`` when it is not JSON)."""
+        from vsfl.game import jsonfile
+
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"{path}: no such level file")
-        return cls.from_json(path.read_text())
+        try:
+            data = jsonfile.read_bytes(path)
+        except jsonfile.JsonInputError as exc:
+            raise LevelFormatError(str(exc)) from None
+        return cls.from_json(data, str(path))
 
     # ----------------------------------------------------------------------------- writing
     def to_dict(self) -> dict[str, Any]:

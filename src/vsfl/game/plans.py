@@ -61,7 +61,11 @@ def parse_plan(level: Level, plan: object, fps: int = C.PHYSICS_FPS) -> list[tup
         if not isinstance(click, (list, tuple)) or len(click) != 2:
             raise UserError(f"plan[{i}]: expected [time_s, block_index], got {click!r}")
         time_s, block = click
-        if isinstance(time_s, bool) or not isinstance(time_s, (int, float)) or not math.isfinite(time_s):
+        if isinstance(time_s, bool) or not isinstance(time_s, (int, float)):
+            raise UserError(f"plan[{i}]: time {time_s!r} is not a finite number of seconds")
+        if isinstance(time_s, int) and time_s.bit_length() > 64:
+            raise UserError(f"plan[{i}][0]: number out of range")
+        if not math.isfinite(time_s):
             raise UserError(f"plan[{i}]: time {time_s!r} is not a finite number of seconds")
         if time_s < 0:
             raise UserError(f"plan[{i}]: time {time_s:g} s is negative")
@@ -69,6 +73,8 @@ def parse_plan(level: Level, plan: object, fps: int = C.PHYSICS_FPS) -> list[tup
             raise UserError(f"plan[{i}]: time {time_s:g} s is past the {C.TIME_LIMIT_S:g} s limit")
         if isinstance(block, bool) or not isinstance(block, int) and not (isinstance(block, float) and block.is_integer()):
             raise UserError(f"plan[{i}]: block index {block!r} is not an integer")
+        if isinstance(block, int) and block.bit_length() > 64:
+            raise UserError(f"plan[{i}][1]: number out of range")
         block = int(block)
         if not 0 <= block < level.num_blocks:
             raise UserError(f"plan[{i}]: unknown block {block} (the level has blocks 0..{level.num_blocks - 1})")

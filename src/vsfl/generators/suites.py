@@ -75,10 +75,9 @@ def suite_path(name: str, directory: Path | None = None) -> Path:
 
 
 def _read(path: Path, name: str) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise UserError(f"suite {name} ({path}): not JSON: {exc.msg} at line {exc.lineno}") from None
+    from vsfl.game import jsonfile
+
+    data = jsonfile.read_json(path, f"suite {name} ({path})")
     if not isinstance(data, Mapping) or data.get("format") != SUITE_FORMAT or not isinstance(data.get("levels"), list):
         raise UserError(f"suite {name} ({path}): not a {SUITE_FORMAT} file (needs 'format' and a 'levels' list)")
     return dict(data)

@@ -16,12 +16,12 @@ Every level is validated. Problems raise `UserError` with one line naming the fi
 from __future__ import annotations
 
 import dataclasses
-import json
 import re
 from collections.abc import Mapping
 from pathlib import Path
 
 from vsfl.errors import UserError
+from vsfl.game import jsonfile
 from vsfl.game.level import InvalidLevel, Level, LevelFormatError
 
 
@@ -46,12 +46,7 @@ def _level(entry: object, where: str) -> Level:
 
 
 def _read_json(path: Path) -> list[Level]:
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise UserError(f"{path}: not JSON ({exc.msg} at line {exc.lineno})") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise UserError(f"{path}: unreadable ({exc})") from None
+    data = jsonfile.read_json(path)
     if isinstance(data, Mapping) and isinstance(data.get("levels"), list):
         data = data["levels"]
     if isinstance(data, list):
@@ -120,8 +115,10 @@ def load_example(path: str | None) -> tuple[str, Level]:
         raise UserError(f"--example: {file}: no such level file")
     try:
         return file.stem, Level.load(file).check(str(file))
-    except (LevelFormatError, InvalidLevel) as exc:
-        raise UserError(f"--example: {file}: {exc}") from None
+    except LevelFormatError as exc:  # names the file already
+        raise UserError(f"--example: {exc}") from None
+    except InvalidLevel as exc:
+        raise UserError(f"--example: {exc}") from None
 
 
 def unique_names(pools: list[Pool]) -> list[str]:

@@ -17,9 +17,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import re
 from typing import Any
 
+from vsfl.game import jsonfile
+from vsfl.game.jsonfile import JsonInputError
 from vsfl.game.level import Level, LevelFormatError
 
 REJECTION_REASONS = {
@@ -93,13 +96,15 @@ def strip_code_fence(text: str) -> str:
 
 
 def loads_lenient(text: str) -> Any:
-    """`json.loads` after removing code fences and trailing commas (the thesis' own sample
-    config has them). Raises `json.JSONDecodeError`."""
+    """`vsfl.game.jsonfile.parse` (bounded nesting, finite numbers) after removing code fences
+    and trailing commas (the thesis' own sample config has them). Raises `JsonInputError`."""
     body = strip_code_fence(text)
     try:
-        return json.loads(body)
-    except json.JSONDecodeError:
-        return json.loads(_TRAILING_COMMA.sub(r"\1", body))
+        return jsonfile.parse(body)
+    except JsonInputError as exc:
+        if exc.field != "json":
+            raise
+        return jsonfile.parse(_TRAILING_COMMA.sub(r"\1", body))
 
 
 def _first_json_object(text: str) -> str | None:
@@ -110,8 +115,14 @@ def _first_json_object(text: str) -> str | None:
     return text[start : end + 1]
 
 
-def _json_error(exc: json.JSONDecodeError) -> str:
-    return f"{exc.msg} at line {exc.lineno} column {exc.colno}"
+def _json_error(exc: JsonInputError) -> str:
+    return exc.problem if exc.field == "json" else str(exc)
+
+
+def _json_reason(exc: JsonInputError) -> str:
+    """json_syntax for text that is not JSON (or nested too deeply), level_format for a
+    number vsfl refuses (out of range, NaN, Infinity)."""
+    return "json_syntax" if exc.field == "json" else "level_format"
 
 
 def level_from_config(config: Any) -> tuple[Level | None, str | None, str | None]:
@@ -119,8 +130,8 @@ def level_from_config(config: Any) -> tuple[Level | None, str | None, str | None
     if isinstance(config, str):
         try:
             config = loads_lenient(config)
-        except json.JSONDecodeError as exc:
-            return None, "json_syntax", _json_error(exc)
+        except JsonInputError as exc:
+            return None, _json_reason(exc), _json_error(exc)
     try:
         level = Level.from_dict(config)
     except LevelFormatError as exc:
@@ -143,22 +154,25 @@ def parse_generation_reply(text: str | None) -> GenerationParse:
             return GenerationParse(think, description, None, "json_syntax", "the <new_game_config> part is empty")
         try:
             config = loads_lenient(config_text)
-        except json.JSONDecodeError as exc:
-            return GenerationParse(think, description, None, "json_syntax", _json_error(exc))
+        except JsonInputError as exc:
+            return GenerationParse(think, description, None, _json_reason(exc), _json_error(exc))
         level, reason, detail = level_from_config(config)
         return GenerationParse(think, description, level, reason, detail)
     # No tags: the JSON (schema) form, or a bare config.
     candidate = strip_code_fence(text)
     try:
         data = loads_lenient(candidate)
-    except json.JSONDecodeError as exc:
+    except JsonInputError as exc:
+        if exc.field != "json":  # JSON, but holding a number vsfl refuses
+            return GenerationParse(think, description, None, _json_reason(exc), _json_error(exc))
         inner = _first_json_object(candidate)
         if inner is None:
             return GenerationParse(think, description, None, "no_config", "no <new_game_config> part and no JSON")
         try:
             data = loads_lenient(inner)
-        except json.JSONDecodeError:
-            return GenerationParse(think, description, None, "json_syntax", _json_error(exc))
+        except JsonInputError as inner_exc:
+            shown = exc if inner_exc.field == "json" else inner_exc
+            return GenerationParse(think, description, None, _json_reason(shown), _json_error(shown))
     if not isinstance(data, dict):
         return GenerationParse(think, description, None, "no_config", f"the JSON reply is a {type(data).__name__}")
     if "new_game_config" in data:
@@ -188,12 +202,17 @@ def _score_value(value: Any) -> tuple[int | None, str | None]:
     if isinstance(value, bool):
         return None, f"score {value!r} is not a number"
     if isinstance(value, (int, float)):
-        number = float(value)
+        try:
+            number = float(value)
+        except OverflowError:
+            return None, "score is out of range"
     else:
         match = _NUMBER.search(str(value))
         if not match:
             return None, f"no number in the score {str(value)[:40]!r}"
         number = float(match.group(0))
+    if not math.isfinite(number):
+        return None, "score is out of range"
     if not number.is_integer():
         number = round(number)
     if not 1 <= number <= 100:
@@ -217,13 +236,13 @@ def parse_score_reply(text: str | None) -> ScoreParse:
         return ScoreParse(score, think, evaluation)
     try:
         data = loads_lenient(text)
-    except json.JSONDecodeError:
+    except JsonInputError:
         inner = _first_json_object(text)
         data = None
         if inner is not None:
             try:
                 data = loads_lenient(inner)
-            except json.JSONDecodeError:
+            except JsonInputError:
                 data = None
     if not isinstance(data, dict) or "score" not in data:
         return ScoreParse(None, reason="no_score", detail="no <score> part and no JSON score in the reply")

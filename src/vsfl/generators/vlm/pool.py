@@ -21,12 +21,14 @@ from __future__ import annotations
 import collections
 import dataclasses
 import json
+import math
 import os
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Self
 
 from vsfl.errors import UserError
+from vsfl.game import jsonfile
 from vsfl.game.level import Level, LevelFormatError
 
 RECORD_VERSION = 1
@@ -67,11 +69,71 @@ RECORD_FIELDS = {
 """Every field of a record and what it holds (absent fields read as null)."""
 
 
+def _finite(value: Any) -> Any:
+    """`value` with every NaN or infinite float replaced by None: records are standard JSON,
+    which `iter_records` (`vsfl.game.jsonfile`) reads back (it refuses NaN and Infinity)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {key: _finite(item) for key, item in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_finite(item) for item in value]
+    return value
+
+
 def default_log_path(pool_path: str | Path) -> Path:
     """``x/NAME.jsonl`` -> ``x/NAME.log.jsonl`` (any other name gets ``.log.jsonl`` appended)."""
     pool_path = Path(pool_path)
     stem = pool_path.name.removesuffix(".jsonl")
     return pool_path.with_name(stem + ".log.jsonl")
+
+
+def lock_path(path: str | Path) -> Path:
+    """``x/NAME.jsonl`` -> ``x/NAME.jsonl.lock``: the file a writer locks while it writes."""
+    path = Path(path)
+    return path.with_name(path.name + ".lock")
+
+
+class FileLock:
+    """An exclusive lock on `lock_path(path)` (``flock``, non-blocking) held until `release`.
+
+    The lock file holds the holder's pid. A second writer gets a one-line `UserError` naming the
+    file and that pid at once, never a wait. The kernel drops the lock when the holder exits,
+    however it exits, so a leftover lock file never blocks anyone; it is left in place
+    (removing it would let two writers lock two different files).
+    """
+
+    def __init__(self, path: str | Path, what: str = "pool"):
+        self.path = Path(path)
+        self.lock_file = lock_path(self.path)
+        self._fd: int | None = None
+        try:
+            import fcntl
+        except ImportError:  # not POSIX: no locking
+            return
+        self.lock_file.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.lock_file, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.read(fd, 32).decode("ascii", "replace").strip()
+            os.close(fd)
+            pid = holder if holder.isdigit() else "unknown"
+            raise UserError(
+                f"{self.path}: another writer (pid {pid}) is writing this {what}; "
+                f"wait for it to finish or write to another {what}"
+            ) from None
+        except OSError as exc:
+            os.close(fd)
+            raise UserError(f"{self.path}: cannot lock {self.lock_file} ({exc.strerror or exc})") from None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._fd = fd
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor drops the lock
+            self._fd = None
 
 
 def _repair_torn_tail(path: Path) -> bool:
@@ -91,24 +153,30 @@ def _repair_torn_tail(path: Path) -> bool:
 def iter_records(path: str | Path) -> Iterator[dict[str, Any]]:
     """The records of a pool or log file, in order.
 
-    A torn last line (no newline: the writer was killed) is skipped; any other line that is not
-    a JSON object raises a one-line `UserError` naming the file and line.
+    Each line is read with `vsfl.game.jsonfile` (UTF-8, bounded nesting, finite numbers). A torn
+    last line (no newline: the writer was killed) is skipped; any other line that is not a JSON
+    object raises a one-line `UserError` naming the file and line.
     """
     path = Path(path)
     if not path.is_file():
         raise UserError(f"{path}: no such pool file")
-    with path.open("r", encoding="utf-8") as handle:
-        for number, line in enumerate(handle, start=1):
-            if not line.strip():
-                continue
+    with path.open("rb") as handle:
+        for number, raw in enumerate(handle, start=1):
+            torn = not raw.endswith(b"\n")
+            where = f"{path}:{number}"
             try:
-                record = json.loads(line)
-            except json.JSONDecodeError:
-                if not line.endswith("\n"):
+                line = jsonfile.decode(raw, where)
+                if not line.strip():
+                    continue
+                record = jsonfile.parse(line, where)
+            except jsonfile.JsonInputError as exc:
+                if torn:
                     return  # torn tail
-                raise UserError(f"{path}:{number}: not a JSON record") from None
+                if exc.field == "json":
+                    raise UserError(f"{where}: not a JSON record ({exc.problem})") from None
+                raise
             if not isinstance(record, dict):
-                raise UserError(f"{path}:{number}: not a JSON object")
+                raise UserError(f"{where}: not a JSON object")
             yield record
 
 
@@ -172,8 +240,10 @@ class PoolStats:
 class PoolWriter:
     """Appends records to a pool and its log (see the module docstring).
 
-    On opening it repairs torn tails, reads what is there (attempt indices done, accepted
-    hashes, stats) and copies to the pool any accepted log record missing from it.
+    On opening it locks the pool and the log (`FileLock`: a second writer of either, in any
+    process, is refused with a one-line `UserError` naming the file and the first writer's pid),
+    repairs torn tails, reads what is there (attempt indices done, accepted hashes, stats) and
+    copies to the pool any accepted log record missing from it. The locks are held until `close`.
     durable: fsync after every record (crash-safe against power loss, not only kills).
     Not thread-safe: call `add` from one thread.
     """
@@ -184,6 +254,16 @@ class PoolWriter:
         if self.pool_path.resolve() == self.log_path.resolve():
             raise UserError(f"{self.pool_path}: the pool and its log must be different files")
         self.durable = durable
+        self._locks: list[FileLock] = []
+        try:
+            self._locks.append(FileLock(self.pool_path, "pool"))
+            self._locks.append(FileLock(self.log_path, "log"))
+            self._open()
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self) -> None:
         for path in (self.pool_path, self.log_path):
             path.parent.mkdir(parents=True, exist_ok=True)
             _repair_torn_tail(path)
@@ -227,7 +307,8 @@ class PoolWriter:
         return max(self.done_attempts) + 1 if self.done_attempts else 0
 
     def _append(self, handle: Any, record: dict[str, Any]) -> None:
-        handle.write(json.dumps(record, ensure_ascii=False, separators=(",", ":")) + "\n")
+        text = json.dumps(_finite(record), ensure_ascii=False, separators=(",", ":"), allow_nan=False)
+        handle.write(text + "\n")
         handle.flush()
         if self.durable:
             os.fsync(handle.fileno())
@@ -261,9 +342,14 @@ class PoolWriter:
         return record
 
     def close(self) -> None:
-        for handle in (self._log, self._pool):
-            if not handle.closed:
+        for handle in (getattr(self, "_log", None), getattr(self, "_pool", None)):
+            if handle is not None and not handle.closed:
                 handle.close()
+        self._release()
+
+    def _release(self) -> None:
+        while self._locks:
+            self._locks.pop().release()
 
     def __enter__(self) -> Self:
         return self
