@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 import subprocess
@@ -279,3 +280,141 @@ def test_cli_rerun_of_a_full_pool_makes_no_request(tmp_path):
         again = CliRunner().invoke(app, args)
     assert again.exit_code == 0 and server.count == requests == 3
     assert "accepted: 3 / 3 wanted  (+0 this run)" in again.output
+
+
+# ------------------------------------------------------------------ one writer per pool
+HOLD_POOL = """
+import sys
+from vsfl.generators.vlm.pool import PoolWriter
+with PoolWriter(sys.argv[1], sys.argv[2] if len(sys.argv) > 2 else None):
+    print("locked", flush=True)
+    sys.stdin.read()
+"""
+
+
+def _pool_holder(*paths: Path) -> subprocess.Popen:
+    """Another process with a `PoolWriter` open on `paths` (pool[, log]) until its stdin closes."""
+    env = dict(os.environ, PYTHONPATH=str(REPO / "src"))
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_POOL, *map(str, paths)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True, env=env)  # fmt: skip
+    assert holder.stdout.readline().strip() == "locked"
+    return holder
+
+
+def _refusal(path: Path, pid: int, what: str) -> str:
+    return f"{path}: another writer (pid {pid}) is writing this {what}; wait for it to finish or write to another {what}"
+
+
+def test_a_second_writer_of_a_pool_or_log_is_refused_naming_the_first_ones_pid(tmp_path):
+    pool = tmp_path / "p.jsonl"
+    holder = _pool_holder(pool)
+    try:
+        with pytest.raises(UserError) as info:
+            PoolWriter(pool)
+        assert str(info.value) == _refusal(pool, holder.pid, "pool")
+        other_pool = tmp_path / "q.jsonl"
+        with pytest.raises(UserError) as info:  # another pool, but the same log
+            PoolWriter(other_pool, default_log_path(pool))
+        assert str(info.value) == _refusal(default_log_path(pool), holder.pid, "log")
+        assert not other_pool.exists()  # refused before touching anything
+        proc = _cli("generate", "--base-url", "http://127.0.0.1:9/v1", "--model", "m", "-n", "40", "-o", str(pool))
+        out, err = proc.communicate(timeout=120)
+        assert proc.returncode == 2 and out == ""
+        assert err == f"vsfl: error: {_refusal(pool, holder.pid, 'pool')}\n"
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=60)
+    with PoolWriter(pool) as writer:  # the holder is gone: the pool is free again
+        assert writer.accepted == 0
+
+
+def test_two_generate_runs_on_one_pool_the_second_is_refused(tmp_path):
+    pool = tmp_path / "pool.jsonl"
+    log = default_log_path(pool)
+    gate = threading.Event()
+
+    def behaviour(number: int, body: dict) -> Answer:
+        return Answer(text=level_reply_text(number), wait_for=gate if number == 2 else None)
+
+    with FakeOpenAIServer(behaviour) as server:
+        args = ["generate", "--base-url", server.base_url, "--model", "fake-model", "--api-key-env", "",
+                "--template", "variation", "-n", "8", "-o", str(pool), "--concurrency", "1"]  # fmt: skip
+        first = _cli(*args)
+        try:
+            deadline = time.monotonic() + 120
+            while time.monotonic() < deadline and server.count < 3:  # the first run holds request 2
+                time.sleep(0.1)
+            assert server.count == 3
+            second = _cli(*args)
+            out, err = second.communicate(timeout=120)
+            assert second.returncode == 2 and out == ""
+            assert err == f"vsfl: error: {_refusal(pool, first.pid, 'pool')}\n"
+            assert server.count == 3  # the second run sent nothing
+        finally:
+            gate.set()
+        out, err = first.communicate(timeout=120)
+    assert first.returncode == 0, err
+    attempts = [r["attempt"] for r in read_records(log)]
+    assert attempts == list(range(8))
+    hashes = [r["level_hash"] for r in read_records(pool)]
+    assert len(hashes) == len(set(hashes)) == 8
+
+
+# ------------------------------------------------------------------ credentials in --base-url
+def _secret_url(port: int) -> str:
+    return f"http://user:SECRET@127.0.0.1:{port}/v1?api_key=SECRET&token=SECRET"
+
+
+def _shown_url(port: int) -> str:
+    return f"http://***@127.0.0.1:{port}/v1?api_key=***&token=***"
+
+
+def _assert_no_secret_in(folder: Path, *texts: str) -> None:
+    for text in texts:
+        assert "SECRET" not in text, text
+    files = [path for path in folder.rglob("*") if path.is_file()]
+    assert files
+    for path in files:
+        assert b"SECRET" not in path.read_bytes(), path
+
+
+def test_credentials_in_the_base_url_are_in_no_record_and_no_output(tmp_path):
+    pool = tmp_path / "p.jsonl"
+    with FakeOpenAIServer(levels_by_request) as server:
+        proc = _cli("generate", "--base-url", _secret_url(server.port), "--model", "fake-model", "--api-key-env", "",
+                    "--template", "variation", "-n", "3", "-o", str(pool), "--concurrency", "1")  # fmt: skip
+        out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert "accepted: 3 / 3 wanted" in out
+    # the requests went to the real URL, credentials included (userinfo as HTTP basic auth) ...
+    assert server.paths == ["/v1/chat/completions?api_key=SECRET&token=SECRET"] * 3
+    assert server.authorizations == ["Basic " + base64.b64encode(b"user:SECRET").decode()] * 3
+    # ... and what was stored and shown is the redacted one
+    records = read_records(default_log_path(pool)) + read_records(pool)
+    assert {r["base_url"] for r in records} == {_shown_url(server.port)}
+    _assert_no_secret_in(tmp_path, out, err)
+
+
+def test_credentials_in_the_base_url_are_not_in_error_messages(tmp_path):
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    dead = _cli("generate", "--base-url", _secret_url(port), "--model", "m", "-n", "1", "-o", str(tmp_path / "d.jsonl"))
+    _, err = dead.communicate(timeout=120)
+    assert dead.returncode == 2
+    assert err == f"vsfl: error: cannot reach the model server at {_shown_url(port)}: connection refused\n"
+    # a server that keeps failing, echoing the key in its error body
+    pool = tmp_path / "p.jsonl"
+    with FakeOpenAIServer(error(500, "no such key: SECRET")) as server:
+        failing = _cli("generate", "--base-url", _secret_url(server.port), "--model", "fake-model", "--api-key-env", "",
+                       "--max-retries", "0", "-n", "2", "-o", str(pool))  # fmt: skip
+        out, err = failing.communicate(timeout=120)
+    assert failing.returncode == 2
+    assert err == (f"vsfl: error: the model server at {_shown_url(server.port)} stopped answering: "
+                   "HTTP 500: no such key: *** (gave up after 1 tries)\n")  # fmt: skip
+    log = read_records(default_log_path(pool))
+    assert [r["reason"] for r in log] == ["request_failed"] * 3
+    assert log[0]["detail"] == "HTTP 500: no such key: *** (gave up after 1 tries)"
+    _assert_no_secret_in(tmp_path, out, err)

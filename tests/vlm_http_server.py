@@ -20,6 +20,7 @@ from collections import deque
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any, Self
+from urllib.parse import urlsplit
 
 
 @dataclasses.dataclass
@@ -55,6 +56,7 @@ class FakeOpenAIServer:
         self.script: deque[Behaviour] = deque()
         self.requests: list[dict[str, Any]] = []
         self.authorizations: list[str | None] = []
+        self.paths: list[str] = []
         self.model = model
         self.lock = threading.Lock()
         self.in_flight = 0
@@ -81,7 +83,7 @@ class FakeOpenAIServer:
                     pass
 
             def do_GET(self) -> None:
-                if self.path.rstrip("/").endswith("/models"):
+                if urlsplit(self.path).path.rstrip("/").endswith("/models"):
                     body = {"object": "list", "data": [{"id": server.model, "object": "model", "owned_by": "test"}]}
                     self._send(200, json.dumps(body).encode())
                 else:
@@ -90,7 +92,7 @@ class FakeOpenAIServer:
             def do_POST(self) -> None:
                 length = int(self.headers.get("Content-Length") or 0)
                 body = json.loads(self.rfile.read(length) or b"{}")
-                if not self.path.rstrip("/").endswith("/chat/completions"):
+                if not urlsplit(self.path).path.rstrip("/").endswith("/chat/completions"):
                     self._send(404, b'{"error": {"message": "not found"}}')
                     return
                 with server.lock:
@@ -98,6 +100,7 @@ class FakeOpenAIServer:
                     server.count += 1
                     server.requests.append(body)
                     server.authorizations.append(self.headers.get("Authorization"))
+                    server.paths.append(self.path)
                     behaviour = server.script.popleft() if server.script else server.default
                     server.in_flight += 1
                     server.max_in_flight = max(server.max_in_flight, server.in_flight)

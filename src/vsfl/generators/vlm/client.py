@@ -22,10 +22,12 @@ import os
 import random
 import threading
 import time
+import urllib.parse
 from collections.abc import Callable
 from typing import Any
 
 from vsfl.errors import UserError
+from vsfl.generators.vlm.redact import redact_url, scrub
 
 STRUCTURED_DIALECTS = ("openai", "llama-cpp", "gbnf", "none")
 """How to ask for schema-constrained output:
@@ -95,7 +97,7 @@ class Endpoint:
     chat request (e.g. llama.cpp's ``top_k``, ``min_p``); recorded by the caller.
     """
 
-    base_url: str
+    base_url: str = dataclasses.field(repr=False)  # may hold credentials: see vsfl.generators.vlm.redact
     model: str
     api_key_env: str | None = "OPENAI_API_KEY"
     vision: bool = False
@@ -173,6 +175,19 @@ def structured_output_fields(dialect: str, schema: dict[str, Any] | None, name: 
     raise ValueError(f"unknown dialect {dialect!r}")
 
 
+def split_query(url: str) -> tuple[str, dict[str, str]]:
+    """(`url` without its query and fragment, the query's parameters).
+
+    The openai SDK appends request paths to the base URL's query (``/v1?key=K`` becomes
+    ``/v1/?key=Kchat/completions``), so a query written into ``--base-url`` is sent as the SDK's
+    ``default_query`` instead: on every request, after the request's own path."""
+    parts = urllib.parse.urlsplit(url)
+    if not parts.query and not parts.fragment:
+        return url, {}
+    base = urllib.parse.urlunsplit((parts.scheme, parts.netloc, parts.path, "", ""))
+    return base, dict(urllib.parse.parse_qsl(parts.query, keep_blank_values=True))
+
+
 def _has_image(messages: list[dict[str, Any]]) -> bool:
     for message in messages:
         content = message.get("content")
@@ -199,12 +214,18 @@ def _retry_after_s(exc: Exception) -> float | None:
 
 
 class ChatClient:
-    """Chat completions against one `Endpoint` (see the module docstring)."""
+    """Chat completions against one `Endpoint` (see the module docstring).
+
+    Requests go to the real ``endpoint.base_url``; every message it raises (`UserError`,
+    `RequestFailed`) shows it as `shown_url` (`redact_url`: no userinfo, no secret-looking query
+    values) and has the URL's secrets scrubbed from whatever the server said.
+    """
 
     def __init__(self, endpoint: Endpoint, *, seed: int = 0, sleep: Callable[[float], None] = time.sleep):
         import openai
 
         self.endpoint = endpoint
+        self.shown_url = redact_url(endpoint.base_url)
         self._openai = openai
         api_key = "not-needed"
         if endpoint.api_key_env:
@@ -213,8 +234,9 @@ class ChatClient:
                 if "api.openai.com" in endpoint.base_url:
                     raise UserError(f"set the environment variable {endpoint.api_key_env} to your OpenAI API key")
                 api_key = "not-needed"
+        base_url, query = split_query(endpoint.base_url)
         self._client = openai.OpenAI(
-            base_url=endpoint.base_url, api_key=api_key, timeout=endpoint.timeout_s, max_retries=0
+            base_url=base_url, api_key=api_key, timeout=endpoint.timeout_s, max_retries=0, default_query=query or None
         )
         self._slots = threading.BoundedSemaphore(endpoint.concurrency)
         self._rng = random.Random(seed)
@@ -233,10 +255,10 @@ class ChatClient:
         except openai.NotFoundError:
             return
         except openai.APIConnectionError as exc:
-            raise UserError(f"cannot reach the model server at {self.endpoint.base_url}: {_cause(exc)}") from None
+            raise UserError(self._scrub(f"cannot reach the model server at {self.shown_url}: {_cause(exc)}")) from None
         except openai.AuthenticationError as exc:
             raise UserError(
-                f"the model server at {self.endpoint.base_url} refused the API key: {_status_line(exc)}"
+                self._scrub(f"the model server at {self.shown_url} refused the API key: {_status_line(exc)}")
             ) from None
         except openai.APIStatusError:
             return  # it answers; /models may just be unsupported
@@ -287,14 +309,19 @@ class ChatClient:
                 if exc.status_code in (408, 409):
                     problem, connection, wait_hint = _status_line(exc), False, None
                 else:
-                    raise UserError(f"the model server at {endpoint.base_url} answered {_status_line(exc)}") from None
+                    raise UserError(
+                        self._scrub(f"the model server at {self.shown_url} answered {_status_line(exc)}")
+                    ) from None
             if attempts > endpoint.max_retries:
-                raise RequestFailed(f"{problem} (gave up after {attempts} tries)", attempts, connection)
+                raise RequestFailed(self._scrub(f"{problem} (gave up after {attempts} tries)"), attempts, connection)
             with self._rng_lock:
                 delay = backoff_delay(attempts - 1, endpoint.backoff_initial_s, endpoint.backoff_max_s, self._rng)
             if wait_hint is not None:
                 delay = min(max(delay, wait_hint), endpoint.backoff_max_s)
             self._sleep(delay)
+
+    def _scrub(self, text: str) -> str:
+        return scrub(text, self.endpoint.base_url)
 
     def _reply(self, completion: Any, started: float, attempts: int) -> ChatReply:
         choices = getattr(completion, "choices", None) or []

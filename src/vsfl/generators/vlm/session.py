@@ -16,6 +16,7 @@ from typing import Any
 from vsfl.errors import UserError
 from vsfl.generators.vlm.client import ChatClient, Endpoint, Pricing, default_pricing
 from vsfl.generators.vlm.embedded import EmbeddedServer, embedded_endpoint, require_embedded
+from vsfl.generators.vlm.redact import redact_url
 
 SEEING_MODEL_PREFIXES = ("gpt-4.1", "gpt-4o", "gpt-5", "o3", "o4")
 """Models assumed able to see when ``vision`` is left to auto (None)."""
@@ -32,7 +33,7 @@ class ModelSpec:
     server, and how many such servers to run side by side (requests are spread over them).
     """
 
-    base_url: str | None = None
+    base_url: str | None = dataclasses.field(default=None, repr=False)  # may hold credentials
     model: str | None = None
     api_key_env: str | None = "OPENAI_API_KEY"
     vision: bool | None = None
@@ -72,8 +73,9 @@ class BalancedClient:
 
 @dataclasses.dataclass
 class ModelSession:
-    """A ready client; `base_url_label` is what records store (``embedded`` for vsfl's own
-    server, whose port changes every run)."""
+    """A ready client; `base_url_label` is what records store and messages show: the base URL
+    as `redact_url` writes it (no credentials), or ``embedded`` for vsfl's own server, whose
+    port changes every run."""
 
     client: ChatClient | BalancedClient
     endpoint: Endpoint
@@ -110,7 +112,7 @@ def open_model(spec: ModelSpec, *, seed: int = 0) -> Iterator[ModelSession]:
         endpoint = _remote_endpoint(spec)
         client = ChatClient(endpoint, seed=seed)
         client.check_reachable()
-        yield ModelSession(client, endpoint, spec.base_url, embedded=False)
+        yield ModelSession(client, endpoint, redact_url(spec.base_url) or "", embedded=False)
         return
     if spec.vision:
         raise UserError("the embedded model (Gemma 3 270M) is text-only: drop --vision or pass --base-url")
