@@ -243,8 +243,11 @@ def test_train_pool_with_a_number_python_cannot_read_is_one_line(env, tmp_path):
     """A pool line holds a level: a 400-digit integer (OverflowError in float()), a 5000-digit one
     (past Python's int-digit limit), NaN or nesting past the limit is one line naming the
     file, line and field, exit 2."""
-    good = json.dumps({"attempt": 0, "status": "accepted", "level": FALLS.to_dict(), "level_hash": FALLS.stable_hash()})
-    second = json.dumps({"attempt": 1, "status": "accepted", "level": STUCK.to_dict(), "level_hash": STUCK.stable_hash()})
+    def record(attempt: int, level: Level) -> str:
+        return json.dumps({"attempt": attempt, "status": "accepted", "level": level.to_dict(),
+                           "level_hash": level.stable_hash()})  # fmt: skip
+
+    good, second = record(0, FALLS), record(1, STUCK)
     assert '"ball": [[300.0, 480.0, 10.0]]' in second
     cases = {
         "digits400": (second.replace("480.0", "4" * 400), ":2: level.ball[0][1]: number out of range"),

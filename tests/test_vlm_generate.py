@@ -302,7 +302,8 @@ def _pool_holder(*paths: Path) -> subprocess.Popen:
 
 
 def _refusal(path: Path, pid: int, what: str) -> str:
-    return f"{path}: another writer (pid {pid}) is writing this {what}; wait for it to finish or write to another {what}"
+    return (f"{path}: another writer (pid {pid}) is writing this {what}; "
+            f"wait for it to finish or write to another {what}")  # fmt: skip
 
 
 def test_a_second_writer_of_a_pool_or_log_is_refused_naming_the_first_ones_pid(tmp_path):

@@ -136,7 +136,8 @@ def _pool_with_second_line(tmp_path, line: bytes):
         (("120.0", "1" * 5000), r"p\.jsonl:2: level\.ball\[0\]\[1\]: number out of range"),
         (("120.0", "1e400"), r"p\.jsonl:2: level\.ball\[0\]\[1\]: number out of range"),
         (("120.0", "NaN"), r"p\.jsonl:2: level\.ball\[0\]\[1\]: NaN is not a finite number"),
-        (('"level":', '"deep": ' + "[" * 100_000 + "]" * 100_000 + ', "level":'), r"p\.jsonl:2: not a JSON record \(nested deeper"),
+        (('"level":', '"deep": ' + "[" * 100_000 + "]" * 100_000 + ', "level":'),
+         r"p\.jsonl:2: not a JSON record \(nested deeper"),
     ],
     ids=["400_digits", "5000_digits", "1e400", "nan", "deep"],
 )

@@ -29,8 +29,8 @@ from typing import Any
 from vsfl.errors import UserError
 
 MAX_NESTING = 64
-"""Most arrays/objects nested in one another that a document may hold (a level needs 5, a pool
-record 6)."""
+"""Most arrays/objects nested in one another that a document may hold (a level needs at most 5,
+a pool record or a VLM reply 6)."""
 
 _FLOAT_DIGITS = 309
 """An integer with more digits than this is beyond the largest float (about 1.8e308)."""
@@ -42,7 +42,10 @@ _OTHER_BOMS = (
     (b"\xfe\xff", "UTF-16"),
     (b"\xff\xfe", "UTF-16"),
 )
-_STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.DOTALL)
+_STRING = re.compile(r'"[^"\\]*+(?:\\.[^"\\]*+)*+"', re.DOTALL)
+_SUSPECT = re.compile(r"\d{300,}|[eE][+-]?\d{3,}|NaN|Infinity")
+"""Outside strings, what a number vsfl refuses must contain; text without it parses on the fast
+path (no per-number hooks)."""
 _NOT_BRACKET = re.compile(r"[^\[\]{}]+")
 _DEPTH_STEP = {"[": 1, "{": 1, "]": -1, "}": -1}
 
@@ -84,10 +87,10 @@ def decode(data: bytes, source: str | None = None) -> str:
         raise JsonInputError("file", f"not UTF-8 text (byte {exc.start})", source) from None
 
 
-def nesting_depth(text: str, limit: int = MAX_NESTING) -> int:
+def nesting_depth(text: str, limit: int = MAX_NESTING, *, strings_removed: bool = False) -> int:
     """The deepest nesting of arrays/objects in JSON `text` (brackets inside strings do not
     count), scanning no further than the first point deeper than `limit`."""
-    brackets = _NOT_BRACKET.sub("", _STRING.sub("", text))
+    brackets = _NOT_BRACKET.sub("", text if strings_removed else _STRING.sub("", text))
     deepest = 0
     for depth in itertools.accumulate(map(_DEPTH_STEP.__getitem__, brackets)):
         if depth > deepest:
@@ -128,8 +131,11 @@ def parse(text: str, source: str | None = None) -> Any:
         text.encode("utf-8")
     except UnicodeEncodeError as exc:  # lone surrogates: bytes that were not UTF-8 (argv, a str)
         raise JsonInputError("file", f"not UTF-8 text (character {exc.start})", source) from None
-    if nesting_depth(text) > MAX_NESTING:
+    outside_strings = _STRING.sub('""', text)
+    if nesting_depth(outside_strings, strings_removed=True) > MAX_NESTING:
         raise JsonInputError("json", f"nested deeper than {MAX_NESTING} arrays/objects", source)
+    if not _SUSPECT.search(outside_strings):
+        return _loads(text, source)  # no number here can be out of range: the fast path
     bad: list[_BadNumber] = []
 
     def refuse(problem: str) -> _BadNumber:
@@ -154,17 +160,21 @@ def parse(text: str, source: str | None = None) -> Any:
     def parse_constant(name: str) -> _BadNumber:
         return refuse(f"{name} is not a finite number (JSON has no {name})")
 
-    try:
-        data = json.loads(text, parse_int=parse_int, parse_float=parse_float, parse_constant=parse_constant)
-    except json.JSONDecodeError as exc:
-        raise JsonInputError("json", f"{exc.msg} at line {exc.lineno} column {exc.colno}", source) from None
-    except RecursionError:
-        raise JsonInputError("json", f"nested deeper than {MAX_NESTING} arrays/objects", source) from None
+    data = _loads(text, source, parse_int=parse_int, parse_float=parse_float, parse_constant=parse_constant)
     if bad:
         found = _find_bad(data, [])
         parts, number = found if found is not None else ([], bad[0])
         raise JsonInputError(_path(parts), number.problem, source)
     return data
+
+
+def _loads(text: str, source: str | None, **hooks: Any) -> Any:
+    try:
+        return json.loads(text, **hooks)
+    except json.JSONDecodeError as exc:
+        raise JsonInputError("json", f"{exc.msg} at line {exc.lineno} column {exc.colno}", source) from None
+    except RecursionError:
+        raise JsonInputError("json", f"nested deeper than {MAX_NESTING} arrays/objects", source) from None
 
 
 def read_bytes(path: str | Path, source: str | None = None) -> bytes:

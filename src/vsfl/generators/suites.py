@@ -77,7 +77,13 @@ def suite_path(name: str, directory: Path | None = None) -> Path:
 def _read(path: Path, name: str) -> dict[str, Any]:
     from vsfl.game import jsonfile
 
-    data = jsonfile.read_json(path, f"suite {name} ({path})")
+    source = f"suite {name} ({path})"
+    try:
+        data = jsonfile.read_json(path, source)
+    except jsonfile.JsonInputError as exc:
+        if exc.field != "json":
+            raise
+        raise UserError(f"{source}: not JSON: {exc.problem}") from None
     if not isinstance(data, Mapping) or data.get("format") != SUITE_FORMAT or not isinstance(data.get("levels"), list):
         raise UserError(f"suite {name} ({path}): not a {SUITE_FORMAT} file (needs 'format' and a 'levels' list)")
     return dict(data)

@@ -39,7 +39,8 @@ RECORD_FIELDS = {
     "generator": "vlm, random, procedural-shift, procedural-rotate, ...",
     "variant": "prompt variant (VLM only), e.g. variation-think",
     "model": "model name as sent to the server (VLM only)",
-    "base_url": "the server's base URL (VLM only; 'embedded' for vsfl's own llama server)",
+    "base_url": "the server's base URL with credentials redacted (redact_url); 'embedded' for vsfl's own llama "
+    "server (VLM only)",
     "structured": "structured-output dialect: openai, llama-cpp or none (VLM only)",
     "temperature": "sampling temperature (VLM only)",
     "max_tokens": "completion token limit (VLM only)",
