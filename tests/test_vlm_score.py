@@ -8,6 +8,7 @@ import pytest
 from typer.testing import CliRunner
 from vlm_http_server import Answer, FakeOpenAIServer
 
+from vsfl.errors import UserError
 from vsfl.game.builtin import template
 from vsfl.generators.vlm.client import ChatClient, Endpoint
 from vsfl.generators.vlm.evaluate import (
@@ -99,3 +100,57 @@ def test_score_cli(tmp_path):
     assert "score mean 84.0, std 0.0, min 84, max 84, share in [80, 90] 100%" in result.output
     assert (tmp_path / "p.scores.png").is_file()
     assert server.requests[0]["response_format"]["json_schema"]["name"] == "evaluation"
+
+
+def test_score_cli_keeps_credentials_in_the_base_url_out_of_records_and_output(tmp_path):
+    from vsfl.cli import app
+
+    pool = tmp_path / "p.jsonl"
+    with PoolWriter(pool, durable=False) as writer:
+        level = levels(1)[0]
+        writer.add({"attempt": 0, "generator": "test", "status": "accepted", "level": level.to_dict(),
+                    "level_hash": level.stable_hash()})  # fmt: skip
+    with FakeOpenAIServer(lambda n, b: Answer(text="<score>70</score>")) as server:
+        url = f"http://judge:SECRET@127.0.0.1:{server.port}/v1?key=SECRET"
+        result = CliRunner().invoke(app, ["score", str(pool), "--base-url", url, "--model", "judge",
+                                          "--api-key-env", ""])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    assert server.paths == ["/v1/chat/completions?key=SECRET"]  # the real URL was used
+    (record,) = read_records(tmp_path / "p.scores.jsonl")
+    assert record["base_url"] == f"http://***@127.0.0.1:{server.port}/v1?key=***"
+    assert "SECRET" not in result.output
+    assert not [p for p in tmp_path.iterdir() if p.is_file() and b"SECRET" in p.read_bytes()]
+
+
+HOLD_LOCK = """
+import sys
+from vsfl.generators.vlm.pool import FileLock
+lock = FileLock(sys.argv[1], "scores file")
+print("locked", flush=True)
+sys.stdin.read()
+"""
+
+
+def test_a_scores_file_has_one_writer(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    path = tmp_path / "s.scores.jsonl"
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "src"))
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(path)], stdin=subprocess.PIPE,
+                              stdout=subprocess.PIPE, text=True, env=env)  # fmt: skip
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with FakeOpenAIServer(score_by_ball_x) as server, pytest.raises(UserError) as info:
+            score_levels(levels(2), session_for(server), path)
+        assert str(info.value) == (f"{path}: another writer (pid {holder.pid}) is writing this scores file; "
+                                   "wait for it to finish or write to another scores file")  # fmt: skip
+        assert server.count == 0 and not path.exists()
+    finally:
+        holder.stdin.close()
+        holder.wait(timeout=60)
+    score_by_ball_x.seen = []
+    with FakeOpenAIServer(score_by_ball_x) as server:
+        assert len(score_levels(levels(2), session_for(server), path)) == 2  # free again
