@@ -7,11 +7,14 @@ from pathlib import Path
 
 import typer
 
+from vsfl.checks import number_range
+
 
 def bench_sim(
     batches: str = typer.Option("1,256,4096,16384", help="Comma-separated batch sizes."),
     repeats: int = typer.Option(5, min=1, help="Timed calls per figure (the median is reported)."),
-    reference_seconds: float = typer.Option(5.0, min=0.5, help="Seconds to run each single-environment reference."),
+    reference_seconds: float = typer.Option(5.0, help="Seconds to run each single-environment reference (0.5-3600).",
+                                            callback=number_range(minimum=0.5, maximum=3600.0)),
     kernels: str = typer.Option("", help="Comma-separated physics kernels to measure (native, xla); "
                                 "default: every kernel this machine can run."),
     json_out: Path = typer.Option(None, "--json", help="Also write the figures to this JSON file."),

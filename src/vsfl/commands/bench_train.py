@@ -7,6 +7,8 @@ from pathlib import Path
 
 import typer
 
+from vsfl.checks import LEARNING_RATE, number_range
+
 
 def bench_train(
     repeats: int = typer.Option(3, min=1, help="Timed calls per vsfl figure (the median is reported; "
@@ -14,7 +16,8 @@ def bench_train(
     baseline_iterations: int = typer.Option(3, min=1, help="Timed SB3 iterations (after one warm-up)."),
     baseline_processes: int = typer.Option(0, min=0, help="SB3 env worker processes (0: all 64 envs in-process)."),
     skip_baseline: bool = typer.Option(False, help="Measure vsfl only (no torch needed)."),
-    learning_rate: float = typer.Option(None, help="Override the PPO learning rate (no effect on speed)."),
+    learning_rate: float = typer.Option(None, help="Override the PPO learning rate, in (0, 1] (no effect on speed).",
+                                        callback=number_range(**LEARNING_RATE)),
     json_out: Path = typer.Option(None, "--json", help="Also write the figures to this JSON file."),
 ) -> None:
     """Training agent-steps/s at Table C.1 settings on the template: rollout, update (with its

@@ -23,6 +23,7 @@ from typing import Annotated
 
 import typer
 
+from vsfl.checks import AT_LEAST_ONE, number_range
 from vsfl.errors import UserError
 
 DEMO_METHOD = "v-sfl"
@@ -38,8 +39,10 @@ def _final_success(plots_dir: Path) -> dict[str, float | None]:
 def demo(
     out: Annotated[Path, typer.Option("-o", "--out", help="Folder for the outputs.")] = Path("out/demo"),
     preset: Annotated[str, typer.Option(help="Training preset: cpu (minutes here), paper (a GPU) or tiny.")] = "cpu",
-    steps: Annotated[int | None, typer.Option(help="Training agent-steps per seed (default: the preset's).")] = None,
-    seeds: Annotated[int, typer.Option(help="Training seeds, vmapped in one process.")] = 1,
+    steps: Annotated[int | None, typer.Option(help="Training agent-steps per seed (default: the preset's).",
+                                              callback=number_range(**AT_LEAST_ONE))] = None,
+    seeds: Annotated[int, typer.Option(help="Training seeds, vmapped in one process.",
+                                       callback=number_range(**AT_LEAST_ONE))] = 1,
     train: Annotated[bool, typer.Option("--train/--no-train", help="Train, evaluate and plot after the search.")] = True,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bars.")] = False,
 ) -> None:
@@ -61,10 +64,12 @@ def demo(
     if train:
         from vsfl.experiments import train_run
         from vsfl.experiments.plots import make_plots
+        from vsfl.ppo import checkpoint
 
         run_dir = out / DEMO_METHOD
-        resume = (run_dir / "run.json").is_file()
-        if resume:
+        started = (run_dir / "run.json").is_file()
+        resume = started and bool(checkpoint.iterations(run_dir))
+        if started:
             spec, pool = train_run.load_run(run_dir)
             if spec.method != DEMO_METHOD or spec.preset != preset or len(spec.seeds) != seeds:
                 raise UserError(f"{run_dir} holds a {spec.method} run ({spec.preset} preset, {len(spec.seeds)} "
@@ -74,7 +79,8 @@ def demo(
         console.print(f"{'resuming' if resume else 'training'} {DEMO_METHOD} ({spec.preset} preset) on "
                       f"{spec.pool['path']} ({pool.size} levels): {spec.ppo.total_timesteps:,} training steps "
                       f"x {len(spec.seeds)} seed(s) -> {run_dir}")
-        _, finished = train_run.train(spec, pool, run_dir, resume=resume, progress=not quiet, console=console)
+        _, finished = train_run.train(spec, pool, run_dir, resume=resume, progress=not quiet, console=console,
+                                      restart=started and not resume)  # killed before its first checkpoint
         written = make_plots([run_dir], out / "plots")
         console.print((out / "plots" / "summary.md").read_text(), end="", soft_wrap=True)
         console.print("wrote " + ", ".join(str(p) for p in written))

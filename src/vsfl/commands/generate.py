@@ -9,6 +9,7 @@ from typing import Any, Self
 
 import typer
 
+from vsfl.checks import AT_LEAST_ONE, PRICE, TEMPERATURE, TIMEOUT, number_range
 from vsfl.errors import UserError
 
 GENERATORS = ("vlm", "random", "procedural-shift", "procedural-rotate")
@@ -81,22 +82,31 @@ VISION_OPTION = typer.Option(None, "--vision/--no-vision", help="declare whether
 STRUCTURED_OPTION = typer.Option("auto", "--structured", help="structured output: auto | openai | llama-cpp | gbnf | none "
                                  "(auto: gbnf for the embedded model, none = the thesis' tags elsewhere)")  # fmt: skip
 CONCURRENCY_OPTION = typer.Option(
-    None, "--concurrency", help="requests in flight (default 4; 1 for the embedded model)"
+    None, "--concurrency", help="requests in flight (default 4; 1 for the embedded model)",
+    callback=number_range(**AT_LEAST_ONE),
 )
-TIMEOUT_OPTION = typer.Option(None, "--timeout", help="per-request timeout in seconds (default 120; 600 embedded)")
-MAX_RETRIES_OPTION = typer.Option(6, "--max-retries", help="retries per request on 429, 5xx, timeouts")
+TIMEOUT_OPTION = typer.Option(None, "--timeout", help="per-request timeout in seconds, > 0 (default 120; 600 embedded)",
+                              callback=number_range(**TIMEOUT))
+MAX_RETRIES_OPTION = typer.Option(6, "--max-retries", help="retries per request on 429, 5xx, timeouts (0-100)",
+                                  callback=number_range(minimum=0, maximum=100))
 PRICE_INPUT_OPTION = typer.Option(
-    None, "--price-input", help="US$ per 1M input tokens (default: known list price, else unknown)"
+    None, "--price-input", help="US$ per 1M input tokens (default: known list price, else unknown)",
+    callback=number_range(**PRICE),
 )
-PRICE_OUTPUT_OPTION = typer.Option(None, "--price-output", help="US$ per 1M output tokens")
+PRICE_OUTPUT_OPTION = typer.Option(None, "--price-output", help="US$ per 1M output tokens",
+                                   callback=number_range(**PRICE))
 SERVERS_OPTION = typer.Option(
-    1, "--servers", help="embedded llama servers run side by side (requests spread over them)"
+    1, "--servers", help="embedded llama servers run side by side (requests spread over them)",
+    callback=number_range(**AT_LEAST_ONE),
 )
 THREADS_OPTION = typer.Option(
     1,
     "--threads",
     help="CPU threads of the embedded llama server (1: on a shared 2-core machine more threads spin and run ~10x slower)",
+    callback=number_range(**AT_LEAST_ONE),
 )
+MAX_TOKENS_CHECK = number_range(**AT_LEAST_ONE)
+"""--max-tokens and --max-text-chars: at least 1 (of generate and score)."""
 
 
 def _summary_lines(stats: Any, *, target: int, accepted: int, before_attempts: int, before_accepted: int,
@@ -167,20 +177,20 @@ def register(app: typer.Typer) -> None:
     @app.command("generate")
     def generate(
         output: Path = typer.Option(..., "-o", "--output", help="pool file (JSONL, accepted levels); the log of every attempt goes beside it as NAME.log.jsonl"),
-        num: int = typer.Option(100, "-n", "--num", help="accepted (distinct, valid) levels wanted in the pool"),
+        num: int = typer.Option(100, "-n", "--num", help="accepted (distinct, valid) levels wanted in the pool", callback=number_range(**AT_LEAST_ONE)),
         generator: str = typer.Option("vlm", "--generator", "-g", help="vlm | random | procedural-shift | procedural-rotate"),
         seed: int = typer.Option(0, "--seed", help="run seed (VLM: each attempt's seed derives from it and the attempt index)"),
         log: Path | None = typer.Option(None, "--log", help="log file (default NAME.log.jsonl beside the pool)"),
         template: str | None = typer.Option(None, "--template", "--variant", help="prompt variant: naive | variation | variation-think | variation-visual | variation-visual-think | shift | rotate (default variation-visual-think; variation-think for the embedded model)"),
         example: Path | None = typer.Option(None, "--example", help="in-context example level (JSON); default the thesis template hole_hard"),
         example_name: str | None = typer.Option(None, "--example-name", help="the example's name in the prompt (default: the file's stem)"),
-        temperature: float = typer.Option(1.0, "--temperature", help="sampling temperature (the thesis: 1.0)"),
-        max_tokens: int | None = typer.Option(None, "--max-tokens", help="completion token cap (default: none; 400 for the embedded model)"),
-        max_text_chars: int | None = typer.Option(None, "--max-text-chars", help="schema bound on think/description length (structured output only; default 60 for the embedded model)"),
-        radius_min: int | None = typer.Option(None, "--radius-min", help="schema bound on the ball radius (structured output only; embedded default 5)"),
-        radius_max: int | None = typer.Option(None, "--radius-max", help="schema bound on the ball radius (structured output only; embedded default 60)"),
-        min_blocks: int | None = typer.Option(None, "--min-blocks", help="schema bound: at least this many blocks (structured output only; embedded default 4)"),
-        max_attempts: int | None = typer.Option(None, "--max-attempts", help="stop after this many attempts in the log (default 5 N + 20)"),
+        temperature: float = typer.Option(1.0, "--temperature", help="sampling temperature in [0, 2] (the thesis: 1.0)", callback=number_range(**TEMPERATURE)),
+        max_tokens: int | None = typer.Option(None, "--max-tokens", help="completion token cap (default: none; 400 for the embedded model)", callback=MAX_TOKENS_CHECK),
+        max_text_chars: int | None = typer.Option(None, "--max-text-chars", help="schema bound on think/description length (structured output only; default 60 for the embedded model)", callback=MAX_TOKENS_CHECK),
+        radius_min: int | None = typer.Option(None, "--radius-min", help="schema bound on the ball radius (structured output only; embedded default 5)", callback=number_range(**AT_LEAST_ONE)),
+        radius_max: int | None = typer.Option(None, "--radius-max", help="schema bound on the ball radius (structured output only; embedded default 60)", callback=number_range(**AT_LEAST_ONE)),
+        min_blocks: int | None = typer.Option(None, "--min-blocks", help="schema bound: at least this many blocks, 1-11 (structured output only; embedded default 4)", callback=number_range(minimum=1, maximum=11)),
+        max_attempts: int | None = typer.Option(None, "--max-attempts", help="stop after this many attempts in the log (default 5 N + 20)", callback=number_range(**AT_LEAST_ONE)),
         base_url: str | None = BASE_URL_OPTION,
         model: str | None = MODEL_OPTION,
         api_key_env: str = API_KEY_ENV_OPTION,

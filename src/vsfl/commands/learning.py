@@ -15,12 +15,18 @@ without a run) are one line on stderr and exit code 2.
 
 from __future__ import annotations
 
+import shlex
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from vsfl.checks import AT_LEAST_ONE, AT_LEAST_ZERO, LEARNING_RATE, number_range
 from vsfl.errors import UserError
+
+POSITIVE = number_range(**AT_LEAST_ONE)
+NON_NEGATIVE = number_range(**AT_LEAST_ZERO)
+LR = number_range(**LEARNING_RATE)
 
 
 def _console():
@@ -46,21 +52,21 @@ def _check_same(stored, given, option: str, run_dir: Path) -> None:
 def train(
     method: Annotated[str | None, typer.Option(help="dr, plr, accel, sfl, v-uniform, v-plr, v-accel or v-sfl.")] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (created; must be new unless --resume).")] = None,
-    steps: Annotated[int | None, typer.Option(help="Training agent-steps per seed (default: the preset's).")] = None,
-    seeds: Annotated[int | None, typer.Option(help="Seeds 0..S-1, vmapped in one process [default: 1].")] = None,
+    steps: Annotated[int | None, typer.Option(help="Training agent-steps per seed (default: the preset's).", callback=POSITIVE)] = None,
+    seeds: Annotated[int | None, typer.Option(help="Seeds 0..S-1, vmapped in one process [default: 1].", callback=POSITIVE)] = None,
     pool: Annotated[str | None, typer.Option(help="Level pool of a v- method (default: the shipped pool).")] = None,
     preset: Annotated[str | None, typer.Option(help="tiny, cpu or paper [default: cpu].")] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")] = False,
-    eval_every: Annotated[int | None, typer.Option(help="Iterations between zero-shot evaluations (0: start and end only).")] = None,
-    eval_suites: Annotated[str | None, typer.Option(help="Test suites, comma-separated, or 'none' [default: all present].")] = None,
+    eval_every: Annotated[int | None, typer.Option(help="Iterations between zero-shot evaluations (0: start and end only).", callback=NON_NEGATIVE)] = None,
+    eval_suites: Annotated[str | None, typer.Option(help="Test suites, comma-separated, or 'none' (with no --eval-levels: no zero-shot evaluation) [default: all present].")] = None,
     eval_levels: Annotated[list[str] | None, typer.Option(help="More test levels: a folder or pool file (repeatable).")] = None,
-    eval_episodes: Annotated[int | None, typer.Option(help="Episodes per test level (default: the preset's).")] = None,
-    lr: Annotated[float | None, typer.Option(help="Adam learning rate (default 2.5e-4, see docs/ppo.md).")] = None,
+    eval_episodes: Annotated[int | None, typer.Option(help="Episodes per test level (default: the preset's).", callback=POSITIVE)] = None,
+    lr: Annotated[float | None, typer.Option(help="Adam learning rate, in (0, 1] (default 2.5e-4, see docs/ppo.md).", callback=LR)] = None,
     lanes: Annotated[str | None, typer.Option(help="Seeds on one device: vmap (batched) or map (one after another; "
                                                    "PLR/ACCEL branch for real) [default: vmap].")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
     tensorboard: Annotated[bool, typer.Option("--tensorboard", help="Also write TensorBoard event files to RUN_DIR/tensorboard (extra: tensorboard).")] = False,
-    stop_after_chunks: Annotated[int | None, typer.Option(hidden=True, help="Stop after N chunks (split a run).")] = None,
+    stop_after_chunks: Annotated[int | None, typer.Option(hidden=True, help="Stop after N chunks (split a run).", callback=POSITIVE)] = None,
 ) -> None:
     """Train a policy with a curriculum method until the training-step budget is spent.
 
@@ -73,7 +79,32 @@ def train(
 
     if out is None:
         raise UserError("--out RUN_DIR is required")
+    train_run.check_run_folder(out)
     console = _console()
+    restart = False
+    fresh = None
+    if not resume and (out / train_run.RUN_FILE).is_file():
+        # The same command run again (after a kill): continue the run when its run.json matches.
+        train_run.load_run(out)  # a training run's folder at all
+        fresh = train_run.resolve_spec(
+            method, preset=preset or "cpu", steps=steps, seeds=1 if seeds is None else seeds, pool=pool, lr=lr,
+            eval_every=eval_every, eval_suites=_suites_option(eval_suites), eval_levels=eval_levels,
+            eval_episodes=eval_episodes, lane_mode=lanes or "vmap")
+        changed = train_run.differences(out, fresh[0])
+        if changed:
+            shown = "; ".join(changed[:3]) + ("; ..." if len(changed) > 3 else "")
+            raise UserError(f"{out} holds another run ({shown}): continue that run with "
+                            f"`vsfl train --out {shlex.quote(str(out))} --resume`, or give another --out")
+        from vsfl.ppo import checkpoint
+
+        if checkpoint.iterations(out):
+            resume = True
+            console.print(f"{out} holds this run (its run.json matches the command): resuming it",
+                          soft_wrap=True, highlight=False, markup=False)
+        else:
+            restart = True
+            console.print(f"{out} holds this run but no checkpoint yet: starting it again",
+                          soft_wrap=True, highlight=False, markup=False)
     if resume:
         spec, level_pool = train_run.load_run(out)
         _check_same(spec.method, method, "--method", out)
@@ -87,6 +118,8 @@ def train(
         _check_same(spec.lane_mode, lanes, "--lanes", out)
         if pool is not None and spec.pool is not None:
             _check_same(spec.pool["path"], pool, "--pool", out)
+    elif fresh is not None:
+        spec, level_pool = fresh
     else:
         spec, level_pool = train_run.resolve_spec(
             method, preset=preset or "cpu", steps=steps, seeds=1 if seeds is None else seeds, pool=pool, lr=lr,
@@ -98,7 +131,8 @@ def train(
                   f"{config.total_timesteps:,} training steps x {len(spec.seeds)} seed(s), "
                   f"{config.num_envs} envs x {config.num_steps} steps per iteration{pool_note}")
     _, finished = train_run.train(spec, level_pool, out, resume=resume, progress=not quiet,
-                                  stop_after_chunks=stop_after_chunks, console=console, tensorboard=tensorboard)
+                                  stop_after_chunks=stop_after_chunks, console=console, tensorboard=tensorboard,
+                                  restart=restart)
     console.print(f"{'finished' if finished else 'stopped (resume with --resume)'}: {out}")
 
 
@@ -106,7 +140,7 @@ def evaluate(
     path: Annotated[Path, typer.Argument(metavar="RUN_DIR|CKPT", help="A run folder (its latest checkpoint) or one checkpoint folder.")],
     suite: Annotated[list[str] | None, typer.Option("--suite", help="Test suite (repeatable) [default: all present, unless --levels].")] = None,
     levels: Annotated[list[str] | None, typer.Option(help="Test levels: a folder of level files, a pool or suite file (repeatable).")] = None,
-    episodes: Annotated[int, typer.Option(help="Episodes per level (stochastic policy).")] = 20,
+    episodes: Annotated[int, typer.Option(help="Episodes per level (stochastic policy).", callback=POSITIVE)] = 20,
     greedy: Annotated[bool, typer.Option("--greedy", help="Argmax actions (one episode per level: the game is deterministic).")] = False,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for eval.json and eval.csv [default: RUN_DIR/eval-<iteration>].")] = None,
     seed: Annotated[int, typer.Option(help="Seed of the episodes' random draws.")] = 0,
@@ -116,7 +150,10 @@ def evaluate(
     from vsfl.experiments.testsets import evaluation_sets
     from vsfl.ppo import checkpoint
 
-    root, iteration = checkpoint._locate(path)
+    root, iteration = checkpoint.locate(path)
+    checkpoint.load_config(root / str(iteration))  # a damaged checkpoint fails here, before any work
+    if out is not None and out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file; a folder for eval.json and eval.csv is expected there")
     suites = suite if suite else (None if not levels else [])
     sets, notes = evaluation_sets(suites, levels)
     console = _console()
@@ -135,25 +172,28 @@ def evaluate(
 def finetune(
     source: Annotated[str | None, typer.Option("--from", help="A run folder, a checkpoint folder or 'scratch'.")] = None,
     levels: Annotated[str | None, typer.Option(help="SUITE[,SUITE] or a folder / pool / suite file to fine-tune on.")] = None,
-    steps: Annotated[int | None, typer.Option(help="Fine-tuning agent-steps per lane (default: the preset's).")] = None,
+    steps: Annotated[int | None, typer.Option(help="Fine-tuning agent-steps per lane (default: the preset's).", callback=POSITIVE)] = None,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (created; must be new unless --resume).")] = None,
     mode: Annotated[str, typer.Option(help="multi: all levels together; single: each level alone.")] = "multi",
     critic_from: Annotated[str | None, typer.Option(help="Take the critic from this run's checkpoint (critic swap).")] = None,
     preset: Annotated[str | None, typer.Option(help="tiny, cpu or paper [default: cpu].")] = None,
-    seeds: Annotated[int | None, typer.Option(help="Seeds of a --from scratch run [default: 1].")] = None,
-    lr: Annotated[float | None, typer.Option(help="Adam learning rate (default 2.5e-4).")] = None,
-    eval_every: Annotated[int | None, typer.Option(help="Iterations between evaluations on the fine-tuning levels.")] = None,
-    eval_episodes: Annotated[int | None, typer.Option(help="Episodes per level (default: the preset's).")] = None,
+    seeds: Annotated[int | None, typer.Option(help="Seeds of a --from scratch run [default: 1].", callback=POSITIVE)] = None,
+    lr: Annotated[float | None, typer.Option(help="Adam learning rate, in (0, 1] (default 2.5e-4).", callback=LR)] = None,
+    eval_every: Annotated[int | None, typer.Option(help="Iterations between evaluations on the fine-tuning levels.", callback=NON_NEGATIVE)] = None,
+    eval_episodes: Annotated[int | None, typer.Option(help="Episodes per level (default: the preset's).", callback=POSITIVE)] = None,
     resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")] = False,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
     tensorboard: Annotated[bool, typer.Option("--tensorboard", help="Also write TensorBoard event files to RUN_DIR/tensorboard (extra: tensorboard).")] = False,
-    stop_after_chunks: Annotated[int | None, typer.Option(hidden=True)] = None,
+    stop_after_chunks: Annotated[int | None, typer.Option(hidden=True, callback=POSITIVE)] = None,
 ) -> None:
     """Fine-tune a trained policy (or a fresh one) on given levels (thesis §5.3)."""
     from vsfl.experiments import finetune as ft
 
     if out is None:
         raise UserError("--out DIR is required")
+    from vsfl.experiments.loop import check_run_folder
+
+    check_run_folder(out)
     console = _console()
     if resume:
         spec, level_set = ft.load_run(out)

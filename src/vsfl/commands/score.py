@@ -12,6 +12,7 @@ from vsfl.commands.generate import (
     BASE_URL_OPTION,
     CONCURRENCY_OPTION,
     MAX_RETRIES_OPTION,
+    MAX_TOKENS_CHECK,
     MODEL_OPTION,
     PRICE_INPUT_OPTION,
     PRICE_OUTPUT_OPTION,
@@ -22,6 +23,7 @@ from vsfl.commands.generate import (
     model_spec_from_options,
     terminate_as_interrupt,
 )
+from vsfl.checks import AT_LEAST_ONE, TEMPERATURE, number_range
 
 
 def register(app: typer.Typer) -> None:
@@ -30,11 +32,11 @@ def register(app: typer.Typer) -> None:
         pool: Path = typer.Argument(..., help="pool (or log) file whose accepted levels are scored"),
         output: Path | None = typer.Option(None, "-o", "--output", help="scores file (JSONL; default NAME.scores.jsonl beside the pool); resumable"),
         histogram: Path | None = typer.Option(None, "--histogram", help="histogram PNG (default NAME.scores.png)"),
-        limit: int | None = typer.Option(None, "--limit", help="score only the first K levels of the pool"),
-        temperature: float = typer.Option(0.4, "--temperature", help="sampling temperature (the thesis: 0.4)"),
-        max_tokens: int | None = typer.Option(None, "--max-tokens", help="completion token cap (default none; 200 for the embedded model)"),
-        max_text_chars: int | None = typer.Option(None, "--max-text-chars", help="schema bound on think/evaluation length (default 60 for the embedded model)"),
-        tries: int = typer.Option(3, "--tries", help="tries per level when replies do not parse"),
+        limit: int | None = typer.Option(None, "--limit", help="score only the first K levels of the pool", callback=number_range(**AT_LEAST_ONE)),
+        temperature: float = typer.Option(0.4, "--temperature", help="sampling temperature in [0, 2] (the thesis: 0.4)", callback=number_range(**TEMPERATURE)),
+        max_tokens: int | None = typer.Option(None, "--max-tokens", help="completion token cap (default none; 200 for the embedded model)", callback=MAX_TOKENS_CHECK),
+        max_text_chars: int | None = typer.Option(None, "--max-text-chars", help="schema bound on think/evaluation length (default 60 for the embedded model)", callback=MAX_TOKENS_CHECK),
+        tries: int = typer.Option(3, "--tries", help="tries per level when replies do not parse", callback=number_range(**AT_LEAST_ONE)),
         seed: int = typer.Option(0, "--seed"),
         base_url: str | None = BASE_URL_OPTION,
         model: str | None = MODEL_OPTION,

@@ -186,7 +186,7 @@ def evaluate_checkpoint(path: str | Path, sets: Sequence[LevelSet], episodes: in
     from vsfl.ppo import checkpoint
 
     config, networks, params, run_info = checkpoint.load_policy(path)
-    root, iteration = checkpoint._locate(path)
+    root, iteration = checkpoint.locate(path)
     params = lane_params(params, run_info)
     lanes = int(jax.tree.leaves(params)[0].shape[0])
     evaluator = Evaluator(networks, config.env_params(), sets, episodes=episodes, greedy=greedy)

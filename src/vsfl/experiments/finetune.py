@@ -27,10 +27,19 @@ import jax
 import jax.numpy as jnp
 
 from vsfl import __version__
+from vsfl.checks import LEARNING_RATE, check_number
 from vsfl.curriculum.common import make_pool_source
 from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
-from vsfl.experiments.loop import RUN_FILE, Program, progress_of, run_loop
+from vsfl.experiments.loop import (
+    RUN_FILE,
+    Program,
+    check_run_folder,
+    console_note,
+    progress_of,
+    read_run_file,
+    run_loop,
+)
 from vsfl.experiments.presets import budget_config, get_preset
 from vsfl.experiments.tensorboard import following
 from vsfl.experiments.testsets import LevelSet, load_level_set, merge_sets, read_levels, write_levels
@@ -92,7 +101,7 @@ def load_finetune_levels(specs: list[str]) -> LevelSet:
 def _source_params(source: str):
     """(config, params with a lane axis, run info, iteration) of a checkpoint."""
     config, _, params, info = checkpoint.load_policy(source)
-    _, iteration = checkpoint._locate(source)
+    _, iteration = checkpoint.locate(source)
     return config, ev.lane_params(params, info), info, iteration
 
 
@@ -110,8 +119,7 @@ def resolve_spec(source: str | None, levels: str | None, steps: int | None, pres
     if mode not in MODES:
         raise UserError(f"unknown --mode {mode!r}; known: {', '.join(MODES)}")
     chosen = get_preset(preset)
-    if lr is not None and lr <= 0:
-        raise UserError(f"--lr must be positive, got {lr}")
+    check_number("--lr", lr, **LEARNING_RATE)
     config = chosen.ppo_config(learning_rate=lr)
     source_method = source_iteration = None
     if source == SCRATCH:
@@ -273,15 +281,14 @@ def finetune(spec: FinetuneSpec, levels: LevelSet, run_dir: str | Path, *, resum
              tensorboard: bool = False):
     """Run or resume the fine-tuning run `spec` in `run_dir`. Returns (state, finished)."""
     run_dir = Path(run_dir)
+    check_run_folder(run_dir)
     program = make_program(spec, levels)
     hook = FinetuneEvalHook(run_dir, spec, levels, program.lanes, console)
     on_chunk, tb_log = following(hook, run_dir, tensorboard)  # fails fast without tensorboardX
     if console is not None:
         for note in levels.notes:
             console.print(f"note: {note}")
-    if resume:
-        hook.last = checkpoint.latest_iteration(run_dir) or 0
-    else:
+    if not resume:
         if checkpoint.latest_iteration(run_dir) is not None:
             raise UserError(f"{run_dir} already holds a run; use --resume or another folder")
         if run_dir.exists() and any(run_dir.iterdir()):
@@ -296,7 +303,8 @@ def finetune(spec: FinetuneSpec, levels: LevelSet, run_dir: str | Path, *, resum
                 "critic_method": spec.critic_method}
     try:
         return run_loop(program, run_dir, resume=resume, run_info=run_info, on_chunk=on_chunk, progress=progress,
-                        stop_after_chunks=stop_after_chunks, label="finetune", extra_logs=(ev.EVAL_FILE,))
+                        stop_after_chunks=stop_after_chunks, label="finetune", extra_logs=(ev.EVAL_FILE,),
+                        note=console_note(console), on_resume=lambda step: setattr(hook, "last", step))
     finally:
         if tb_log is not None:
             tb_log.close()
@@ -308,12 +316,19 @@ def load_run(run_dir: str | Path) -> tuple[FinetuneSpec, LevelSet]:
     path = run_dir / RUN_FILE
     if not path.is_file():
         raise UserError(f"nothing to resume in {run_dir}: no {RUN_FILE} (not a fine-tuning run folder)")
-    data = json.loads(path.read_text())
+    data = read_run_file(path)
     if data.get("kind") != "finetune":
         raise UserError(f"{run_dir} is a {data.get('kind')} run, not a fine-tuning run")
-    spec = FinetuneSpec(source=data["source"], source_method=data["source_method"],
+    try:
+        spec = _spec_of(data)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise UserError(f"{path}: not a fine-tuning run's record ({type(exc).__name__}: {exc})") from None
+    return spec, read_levels(run_dir / LEVELS_FILE)
+
+
+def _spec_of(data: dict) -> FinetuneSpec:
+    return FinetuneSpec(source=data["source"], source_method=data["source_method"],
                         source_iteration=data["source_iteration"], critic_from=data["critic_from"],
                         critic_method=data["critic_method"], mode=data["mode"], level_specs=data["levels"],
                         preset=data["preset"], seeds=data["seeds"], ppo=PPOConfig.from_dict(data["ppo"]),
                         eval_episodes=data["eval"]["episodes"], eval_every=data["eval"]["every"])
-    return spec, read_levels(run_dir / LEVELS_FILE)

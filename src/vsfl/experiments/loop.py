@@ -88,6 +88,56 @@ def truncate_jsonl(path: Path, last_iteration: int) -> None:
     path.write_text("".join(k + "\n" for k in kept))
 
 
+def check_run_folder(run_dir: Path) -> None:
+    """Refuse a path that exists but is not a folder (a run folder is expected there)."""
+    if run_dir.exists() and not run_dir.is_dir():
+        raise UserError(f"--out {run_dir} is a file; a run folder is expected there (give a new or run folder)")
+
+
+def read_run_file(path: Path) -> dict:
+    """The JSON object of a run.json; `UserError` when it does not read."""
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise UserError(f"{path}: not readable JSON ({type(exc).__name__}: {str(exc).splitlines()[0]})") from None
+    if not isinstance(data, dict):
+        raise UserError(f"{path}: not a run record (a JSON object expected)")
+    return data
+
+
+def console_note(console):
+    """`note` for `run_loop`: one line "note: ..." on a rich console (None: the default)."""
+    if console is None:
+        return None
+    return lambda message: console.print(f"note: {message}", soft_wrap=True, highlight=False, markup=False)
+
+
+class TrainingDiverged(UserError):
+    """A chunk's parameters, optimiser state or training loss went NaN or infinite."""
+
+
+def non_finite_problem(state: TrainState, metrics: dict[str, np.ndarray], train_iterations_before: Sequence[int],
+                       lanes: Sequence[dict], start: int) -> str | None:
+    """What is not finite after a chunk, in words, or None: the parameters or optimiser state
+    (`state`, lane axis first), or `losses/total` in an iteration that trained (iterations that
+    only score report NaN losses on purpose)."""
+    bad = checkpoint.non_finite_leaf({"params": state.runner.params, "opt_state": state.runner.opt_state})
+    if bad is not None:
+        return f"non-finite values in {bad}"
+    loss = metrics.get("losses/total")
+    counter = metrics.get("charts/train_iterations")
+    if loss is None or counter is None:
+        return None
+    loss, counter, active = np.asarray(loss), np.asarray(counter), np.asarray(metrics["active"])
+    previous = np.concatenate([np.asarray(train_iterations_before).reshape(-1, 1), counter[:, :-1]], axis=1)
+    trained = active & (counter > previous)
+    broken = trained & ~np.isfinite(loss)
+    if broken.any():
+        lane, i = (int(v) for v in np.argwhere(broken)[0])
+        return f"losses/total is {loss[lane, i]} at iteration {start + i + 1} of lane {lanes[lane]}"
+    return None
+
+
 def _frozen_step(program: Program):
     num_iterations = program.config.num_iterations
 
@@ -162,14 +212,21 @@ def progress_of(state: TrainState) -> dict[str, list[int]]:
 def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run_info: dict | None = None,
              on_chunk: Callable[[TrainState, int, bool], None] | None = None, progress: bool = True,
              stop_after_chunks: int | None = None, label: str = "train",
-             extra_logs: Sequence[str] = ()) -> tuple[TrainState, bool]:
+             extra_logs: Sequence[str] = (), note: Callable[[str], None] | None = None,
+             on_resume: Callable[[int], None] | None = None) -> tuple[TrainState, bool]:
     """Run (or resume) `program` in `run_dir` until every lane has trained `num_iterations`
     iterations. Returns (final state with a lane axis, finished).
 
     on_chunk(state, iterations_run, finished) runs before the first chunk of a fresh run
     (iterations_run 0) and after every chunk, before its checkpoint is written. `stop_after_chunks` stops after that many chunks of
     this call (a run split in parts; the state is checkpointed). `extra_logs`: other JSONL files
-    of the run folder (eval.jsonl) that a resume truncates to the checkpoint as well."""
+    of the run folder (eval.jsonl) that a resume truncates to the checkpoint as well.
+
+    A resume starts from the newest intact checkpoint (`checkpoint.resume_from`: a damaged newer
+    one is moved aside with one line to `note`) and calls `on_resume(iteration)` first. A chunk
+    whose parameters, optimiser state or training loss are not finite stops the run with a
+    `TrainingDiverged` error before its hook and its checkpoint: the last checkpoint written
+    stays the last good one."""
     config = program.config
     run_dir = Path(run_dir)
     run_info = {**(run_info or {}), "lanes": program.lanes}
@@ -178,13 +235,18 @@ def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run
     if resume:
         if existing is None:
             raise UserError(f"nothing to resume in {run_dir}: it holds no checkpoint")
-        stored, stored_info = checkpoint.load_config(run_dir)
-        if stored != config:
-            changed = sorted(k for k, v in config.to_dict().items() if stored.to_dict().get(k) != v)
-            raise UserError(f"cannot resume {run_dir}: its PPO config differs in {', '.join(changed)}")
-        if stored_info.get("lanes") != program.lanes:
-            raise UserError(f"cannot resume {run_dir}: it was run with lanes {stored_info.get('lanes')}")
-        state, done = checkpoint.restore_state(run_dir, checkpoint.abstract_of(initial))
+
+        def same_run(stored: PPOConfig, stored_info: dict) -> None:
+            if stored != config:
+                changed = sorted(k for k, v in config.to_dict().items() if stored.to_dict().get(k) != v)
+                raise UserError(f"cannot resume {run_dir}: its PPO config differs in {', '.join(changed)}")
+            if stored_info.get("lanes") != program.lanes:
+                raise UserError(f"cannot resume {run_dir}: it was run with lanes {stored_info.get('lanes')}")
+
+        state, done, _, _ = checkpoint.resume_from(run_dir, checkpoint.abstract_of(initial), check=same_run,
+                                                   note=note)
+        if on_resume is not None:
+            on_resume(done)
         for name in (METRICS_FILE, *extra_logs):
             truncate_jsonl(run_dir / name, done)
     else:
@@ -207,11 +269,19 @@ def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run
         task = bar.add_task(label, total=budget, completed=trained, rate="")
         while not finished and (stop_after_chunks is None or chunks_run < stop_after_chunks):
             started = time.perf_counter()
+            before = progress_of(state)
             state, metrics = run_chunk(state, jnp.asarray(done, jnp.int32))
             host = jax.device_get(metrics)
             elapsed = time.perf_counter() - started
             log.writelines(json.dumps(line) + "\n" for line in metric_lines(host, program.lanes, done))
             log.flush()
+            problem = non_finite_problem(state, host, before["train_iterations"], program.lanes, done)
+            if problem is not None:
+                last = checkpoint.latest_iteration(run_dir)
+                kept = (f"the last good checkpoint is step {last} in {run_dir}" if last is not None
+                        else "no checkpoint was written")
+                raise TrainingDiverged(f"training diverged: {problem}; stopped without saving iterations {done + 1}-"
+                                       f"{done + config.iterations_per_chunk}, {kept} (try a lower --lr)")
             done += config.iterations_per_chunk
             chunks_run += 1
             counters = progress_of(state)

@@ -120,14 +120,15 @@ def export_run(run_dir: str | Path) -> tuple[Path, int]:
 
 
 def following(hook, run_dir: str | Path, enabled: bool):
-    """(on_chunk, log): `hook` followed by a `TensorBoardLog` update when `enabled` (the log
-    is None otherwise). Checks that tensorboardX is installed before anything runs."""
+    """(on_chunk, log): `hook` (None: no hook) followed by a `TensorBoardLog` update when
+    `enabled` (the log is None otherwise). Checks that tensorboardX is installed before anything runs."""
     if not enabled:
         return hook, None
     log = TensorBoardLog(run_dir)
 
     def on_chunk(state, iteration: int, finished: bool) -> None:
-        hook(state, iteration, finished)
+        if hook is not None:
+            hook(state, iteration, finished)
         log.update()
 
     return on_chunk, log

@@ -31,11 +31,20 @@ import jax
 import jax.numpy as jnp
 
 from vsfl import __version__
+from vsfl.checks import LEARNING_RATE, check_number
 from vsfl.curriculum.registry import METHODS, POOL_METHODS, make_curriculum
 from vsfl.curriculum.types import Callbacks
 from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
-from vsfl.experiments.loop import RUN_FILE, Program, progress_of, run_loop
+from vsfl.experiments.loop import (
+    RUN_FILE,
+    Program,
+    check_run_folder,
+    console_note,
+    progress_of,
+    read_run_file,
+    run_loop,
+)
 from vsfl.experiments.presets import budget_config, get_preset
 from vsfl.experiments.tensorboard import following
 from vsfl.experiments.testsets import (
@@ -98,8 +107,7 @@ def resolve_spec(method: str | None, preset: str = "cpu", steps: int | None = No
     chosen = get_preset(preset)
     if seeds < 1:
         raise UserError(f"--seeds must be at least 1, got {seeds}")
-    if lr is not None and lr <= 0:
-        raise UserError(f"--lr must be positive, got {lr}")
+    check_number("--lr", lr, **LEARNING_RATE)
     config = budget_config(chosen.ppo_config(learning_rate=lr), chosen.steps if steps is None else steps)
     every = chosen.eval_every if eval_every is None else eval_every
     if every < 0:
@@ -204,27 +212,33 @@ class EvalHook:
 
 def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume: bool = False,
           progress: bool = True, stop_after_chunks: int | None = None, console=None,
-          tensorboard: bool = False) -> tuple[TrainState, bool]:
+          tensorboard: bool = False, restart: bool = False) -> tuple[TrainState, bool]:
     """Run or resume the training run `spec` in `run_dir` (see the module docstring). Returns
-    the final state (lane axis) and whether the budget is spent."""
+    the final state (lane axis) and whether the budget is spent. `restart`: start afresh in a
+    folder that holds the same run's files but no checkpoint yet (killed before its first
+    one). With no suite and no level set to evaluate on (`eval_suites == []`, no
+    `eval_levels`) the run does no zero-shot evaluation."""
     run_dir = Path(run_dir)
-    sets, notes = evaluation_sets(spec.eval_suites, spec.eval_levels)
+    check_run_folder(run_dir)
+    no_evaluation = spec.eval_suites == [] and not spec.eval_levels
+    sets, notes = ([], []) if no_evaluation else evaluation_sets(spec.eval_suites, spec.eval_levels)
     info = spec.to_json()
     info["eval"]["sets"] = {s.name: s.size for s in sets}
     info["eval"]["notes"] = notes
     if console is not None:
         for note in notes + (pool.notes if pool is not None else []):
             console.print(f"note: {note}")
+        if no_evaluation:
+            console.print("note: --eval-suites none and no --eval-levels: no zero-shot evaluation during this run")
     program = make_program(spec, pool)
-    hook = EvalHook(run_dir, make_networks(spec.ppo), spec.ppo.env_params(), sets, program.lanes,
-                    spec.eval_episodes, spec.eval_every, spec.eval_greedy, console)
+    hook = None if no_evaluation else EvalHook(run_dir, make_networks(spec.ppo), spec.ppo.env_params(), sets,
+                                               program.lanes, spec.eval_episodes, spec.eval_every, spec.eval_greedy,
+                                               console)
     on_chunk, tb_log = following(hook, run_dir, tensorboard)  # fails fast without tensorboardX
-    if resume:
-        hook.last = checkpoint.latest_iteration(run_dir) or 0
-    else:
+    if not resume:
         if checkpoint.latest_iteration(run_dir) is not None:
             raise UserError(f"{run_dir} already holds a run; use --resume or another folder")
-        if run_dir.exists() and any(run_dir.iterdir()):
+        if run_dir.exists() and any(run_dir.iterdir()) and not restart:
             raise UserError(f"{run_dir} is not empty; choose another folder (or --resume a run there)")
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / RUN_FILE).write_text(json.dumps(info, indent=1) + "\n")
@@ -232,7 +246,8 @@ def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume
             write_levels(run_dir / POOL_SNAPSHOT, pool)
     try:
         return run_loop(program, run_dir, resume=resume, run_info=_run_info(spec), on_chunk=on_chunk, progress=progress,
-                        stop_after_chunks=stop_after_chunks, extra_logs=(ev.EVAL_FILE,))
+                        stop_after_chunks=stop_after_chunks, extra_logs=(ev.EVAL_FILE,), note=console_note(console),
+                        on_resume=None if hook is None else (lambda step: setattr(hook, "last", step)))
     finally:
         if tb_log is not None:
             tb_log.close()
@@ -250,9 +265,43 @@ def load_run(run_dir: str | Path) -> tuple[TrainSpec, LevelSet | None]:
     path = run_dir / RUN_FILE
     if not path.is_file():
         raise UserError(f"nothing to resume in {run_dir}: no {RUN_FILE} (not a training run folder)")
-    data = json.loads(path.read_text())
+    data = read_run_file(path)
     if data.get("kind") != "train":
         raise UserError(f"{run_dir} is a {data.get('kind')} run, not a training run")
-    spec = spec_from_json(data)
+    try:
+        spec = spec_from_json(data)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise UserError(f"{path}: not a training run's record ({type(exc).__name__}: {exc})") from None
     pool = read_levels(run_dir / POOL_SNAPSHOT) if spec.pool is not None else None
     return spec, pool
+
+
+COMPARED = ("method", "preset", "seeds", "ppo", "curriculum", "pool", "lane_mode", "eval")
+"""The run.json fields that must match for a rerun of `vsfl train` to continue a run."""
+
+
+def _comparable(data: dict) -> dict:
+    data = json.loads(json.dumps({k: data.get(k) for k in COMPARED}))
+    if isinstance(data.get("pool"), dict):
+        data["pool"] = {k: data["pool"].get(k) for k in ("path", "hash", "size")}
+    if isinstance(data.get("eval"), dict):
+        data["eval"] = {k: data["eval"].get(k) for k in ("suites", "levels", "episodes", "every", "greedy")}
+    return data
+
+
+def differences(run_dir: str | Path, spec: TrainSpec) -> list[str]:
+    """How the training run stored in `run_dir` (its run.json) differs from `spec`: one
+    "field: stored -> given" entry per differing setting (empty: the same run)."""
+    stored = _comparable(json.loads((Path(run_dir) / RUN_FILE).read_text()))
+    given = _comparable(spec.to_json())
+    found = []
+    for key in COMPARED:
+        a, b = stored.get(key), given.get(key)
+        if a == b:
+            continue
+        if isinstance(a, dict) and isinstance(b, dict):
+            found.extend(f"{key}.{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b))
+                         if a.get(k) != b.get(k))
+        else:
+            found.append(f"{key}: {a!r} -> {b!r}")
+    return found

@@ -113,14 +113,16 @@ def run_training(trainer: Trainer, run_dir: str | Path, seeds: Sequence[int] = (
     done_iterations = 0
     existing = checkpoint.latest_iteration(run_dir)
     if resume and existing is not None:
-        stored, stored_info = checkpoint.load_config(run_dir)
-        if stored != config:
-            changed = sorted(k for k, v in config.to_dict().items() if stored.to_dict().get(k) != v)
-            raise UserError(f"cannot resume {run_dir}: its config differs in {', '.join(changed)}")
-        if stored_info.get("seeds") != seeds:
-            raise UserError(f"cannot resume {run_dir}: it was run with seeds {stored_info.get('seeds')}, "
-                            f"not {seeds}")
-        state, done_iterations = checkpoint.restore_state(run_dir, jax.eval_shape(init, keys))
+        def same_run(stored: PPOConfig, stored_info: dict) -> None:
+            if stored != config:
+                changed = sorted(k for k, v in config.to_dict().items() if stored.to_dict().get(k) != v)
+                raise UserError(f"cannot resume {run_dir}: its config differs in {', '.join(changed)}")
+            if stored_info.get("seeds") != seeds:
+                raise UserError(f"cannot resume {run_dir}: it was run with seeds {stored_info.get('seeds')}, "
+                                f"not {seeds}")
+
+        # the newest intact checkpoint (a damaged newer one is moved aside, with a line on stderr)
+        state, done_iterations, _, _ = checkpoint.resume_from(run_dir, jax.eval_shape(init, keys), check=same_run)
         _truncate_metrics(run_dir / METRICS_FILE, done_iterations)
     else:
         if existing is not None:

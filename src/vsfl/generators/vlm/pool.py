@@ -183,9 +183,17 @@ class PoolWriter:
         self.log_path = Path(log_path) if log_path is not None else default_log_path(self.pool_path)
         if self.pool_path.resolve() == self.log_path.resolve():
             raise UserError(f"{self.pool_path}: the pool and its log must be different files")
+        for what, path in (("pool", self.pool_path), ("log", self.log_path)):
+            if path.exists() and not path.is_file():
+                kind = "a folder" if path.is_dir() else "a special file"
+                hint = " (give -o a file such as NAME.jsonl)" if what == "pool" else " (give --log a file)"
+                raise UserError(f"{path}: is {kind}, not a {what} file{hint}")
         self.durable = durable
         for path in (self.pool_path, self.log_path):
-            path.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise UserError(f"{path}: cannot create its folder {path.parent} ({exc.strerror or exc})") from None
             _repair_torn_tail(path)
         self.stats = PoolStats()
         self.done_attempts: set[int] = set()
