@@ -2,7 +2,9 @@
 it runs until every lane has spent its training-iteration budget whatever the share of
 iterations that train, freezes lanes that finish early, writes one metric line per active lane
 and iteration (NaN as null), resumes to exactly the uninterrupted result, and passes the
-iteration index unbatched (a `cond` on it stays a real branch under the vmap over lanes)."""
+iteration index unbatched (a `cond` on it stays a real branch under the vmap over lanes); a
+resume passes over a damaged checkpoint, and a run whose weights go non-finite stops keeping its
+last good checkpoint."""
 
 import json
 
@@ -12,7 +14,15 @@ import numpy as np
 import pytest
 
 from vsfl.errors import UserError
-from vsfl.experiments.loop import METRICS_FILE, Program, chunk_function, run_loop, truncate_jsonl
+from vsfl.experiments.loop import (
+    METRICS_FILE,
+    Program,
+    TrainingDiverged,
+    chunk_function,
+    non_finite_problem,
+    run_loop,
+    truncate_jsonl,
+)
 from vsfl.ppo import checkpoint
 from vsfl.ppo.config import PPOConfig
 from vsfl.ppo.runner import Runner
@@ -150,3 +160,61 @@ def test_lanes_one_after_another_give_the_same_run_and_resume_exactly(full_run, 
     bad = Program(config=CONFIG, lanes=PROGRAM.lanes, initial_state=initial_state, step=toy_step, lane_mode="scan")
     with pytest.raises(UserError, match="unknown lane mode"):
         chunk_function(bad, devices=1)
+
+
+def test_resume_falls_back_past_a_damaged_checkpoint_and_ends_as_the_uninterrupted_run(full_run, tmp_path):
+    """Checkpoints 3 and 6, the newest garbled: the resume says so in one line, restarts from 3,
+    keeps the damaged one aside and ends exactly as the run that was never interrupted."""
+    full_dir, full_state, _, _ = full_run
+    run_loop(PROGRAM, tmp_path, progress=False, stop_after_chunks=2)
+    assert checkpoint.iterations(tmp_path) == [3, 6]
+    damaged = max((p for p in (tmp_path / "checkpoints" / "6" / "state").rglob("*") if p.is_file()),
+                  key=lambda p: p.stat().st_size)
+    data = bytearray(damaged.read_bytes())
+    data[: min(2000, len(data))] = bytes(min(2000, len(data)))
+    damaged.write_bytes(bytes(data))
+    notes, resumed_at = [], []
+    state, finished = run_loop(PROGRAM, tmp_path, progress=False, resume=True, note=notes.append,
+                               on_resume=resumed_at.append)
+    assert finished and resumed_at == [3]
+    name = damaged.relative_to(tmp_path / "checkpoints" / "6").as_posix()
+    assert len(notes) == 1 and notes[0].startswith(f"checkpoint step 6 is damaged ({name}: checksum mismatch")
+    assert "; resuming from step 3" in notes[0]
+    for a, b in zip(jax.tree.leaves(state), jax.tree.leaves(full_state)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert (tmp_path / METRICS_FILE).read_text() == (full_dir / METRICS_FILE).read_text()
+    assert (tmp_path / checkpoint.DAMAGED_DIR / "6").is_dir()
+    assert checkpoint.verify(checkpoint.checkpoint_folder(tmp_path)) == "verified"
+
+
+def diverging_step(state: TrainState, index):
+    """`toy_step` whose parameter turns NaN from iteration index 3 on (the second chunk)."""
+    state, metrics = toy_step(state, index)
+    w = state.runner.params["w"]
+    runner = state.runner.replace(params={"w": jnp.where(index >= 3, jnp.nan, w)})
+    return state.replace(runner=runner), metrics
+
+
+def test_a_run_whose_parameters_go_non_finite_stops_and_keeps_its_last_good_checkpoint(tmp_path):
+    program = Program(config=CONFIG, lanes=PROGRAM.lanes, initial_state=initial_state, step=diverging_step)
+    calls = []
+    with pytest.raises(TrainingDiverged) as caught:
+        run_loop(program, tmp_path, progress=False, on_chunk=lambda s, it, fin: calls.append(it))
+    message = str(caught.value)
+    assert "\n" not in message and isinstance(caught.value, UserError)
+    assert "non-finite values in params/w" in message and "the last good checkpoint is step 3" in message
+    assert calls == [0, 3]  # the hook (evaluation) never saw the NaN parameters
+    assert checkpoint.iterations(tmp_path) == [3]
+    assert checkpoint.verify(tmp_path / "checkpoints" / "3") == "verified"
+
+
+def test_a_non_finite_training_loss_stops_the_run():
+    """Only iterations that trained count: scoring iterations report NaN losses on purpose."""
+    state = initial_state()
+    counter = np.array([[1, 1, 2]] * 3)
+    loss = np.array([[0.5, np.nan, 0.1]] * 3)  # iteration 2 only scored (counter unchanged): its NaN is fine
+    metrics = {"losses/total": loss, "charts/train_iterations": counter, "active": np.ones((3, 3), bool)}
+    assert non_finite_problem(state, metrics, [0, 0, 0], PROGRAM.lanes, 0) is None
+    loss[1, 2] = np.inf
+    problem = non_finite_problem(state, metrics, [0, 0, 0], PROGRAM.lanes, 0)
+    assert problem == "losses/total is inf at iteration 3 of lane {'seed': 1}"
