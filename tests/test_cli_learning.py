@@ -220,7 +220,7 @@ BAD_ARGUMENTS = [
     (["train", "--method", "dr", "--preset", "huge", "--out", "{tmp}/d"], "unknown preset 'huge'"),
     (["train", "--out", "{tmp}/empty", "--resume"], "nothing to resume"),
     (["train", "--method", "dr"], "--out RUN_DIR is required"),
-    (["train", "--method", "dr", "--steps", "0", "--out", "{tmp}/e"], "--steps must be a positive"),
+    (["train", "--method", "dr", "--steps", "0", "--out", "{tmp}/e"], "--steps must be an integer >= 1, got 0"),
     (["eval", "{tmp}/empty"], "no checkpoint"),
     (["finetune", "--from", "{tmp}/empty", "--levels", "handmade", "--out", "{tmp}/f"], "no checkpoint"),
     (["finetune", "--from", "scratch", "--levels", "no-such-suite", "--out", "{tmp}/g"], "no-such-suite"),

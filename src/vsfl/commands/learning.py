@@ -10,7 +10,10 @@
     vsfl tensorboard RUN_DIR [RUN_DIR ...]   (also: --tensorboard on train and finetune)
 
 Bad arguments (unknown method or preset, a missing pool or checkpoint, --resume on a folder
-without a run) are one line on stderr and exit code 2.
+without a run, a number out of its range: `vsfl.checks`) and damaged checkpoints are one line on
+stderr and exit code 2. `vsfl train` run again with the same command continues its run (from the
+newest intact checkpoint, as --resume does); another command on that folder is refused with the
+command to use.
 """
 
 from __future__ import annotations
@@ -51,12 +54,12 @@ def _check_same(stored, given, option: str, run_dir: Path) -> None:
 
 def train(
     method: Annotated[str | None, typer.Option(help="dr, plr, accel, sfl, v-uniform, v-plr, v-accel or v-sfl.")] = None,
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (created; must be new unless --resume).")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (created; a folder holding the same run is resumed).")] = None,
     steps: Annotated[int | None, typer.Option(help="Training agent-steps per seed (default: the preset's).", callback=POSITIVE)] = None,
     seeds: Annotated[int | None, typer.Option(help="Seeds 0..S-1, vmapped in one process [default: 1].", callback=POSITIVE)] = None,
     pool: Annotated[str | None, typer.Option(help="Level pool of a v- method (default: the shipped pool).")] = None,
     preset: Annotated[str | None, typer.Option(help="tiny, cpu or paper [default: cpu].")] = None,
-    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its last checkpoint.")] = False,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue the run in --out from its newest intact checkpoint.")] = False,
     eval_every: Annotated[int | None, typer.Option(help="Iterations between zero-shot evaluations (0: start and end only).", callback=NON_NEGATIVE)] = None,
     eval_suites: Annotated[str | None, typer.Option(help="Test suites, comma-separated, or 'none' (with no --eval-levels: no zero-shot evaluation) [default: all present].")] = None,
     eval_levels: Annotated[list[str] | None, typer.Option(help="More test levels: a folder or pool file (repeatable).")] = None,
