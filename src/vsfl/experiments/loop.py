@@ -265,11 +265,12 @@ def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run
     finished = min(progress_of(state)["train_iterations"]) >= config.num_iterations
     chunks_run = 0
     with training_progress(progress, label) as bar, open(run_dir / METRICS_FILE, "a") as log:
-        trained = sum(progress_of(state)["train_steps"])
+        counters = progress_of(state)
+        trained = sum(counters["train_steps"])
         task = bar.add_task(label, total=budget, completed=trained, rate="")
         while not finished and (stop_after_chunks is None or chunks_run < stop_after_chunks):
             started = time.perf_counter()
-            before = progress_of(state)
+            before = counters
             state, metrics = run_chunk(state, jnp.asarray(done, jnp.int32))
             host = jax.device_get(metrics)
             elapsed = time.perf_counter() - started
