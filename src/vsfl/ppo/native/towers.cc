@@ -83,6 +83,7 @@ constexpr int kColumnGroup = 16;   // outputs per accumulator group of a lane-bl
 constexpr int kTileRows = 6;       // rows of a dense register tile
 constexpr int kTileVectors = 4;    // registers across a dense register tile (6 x 64 floats)
 constexpr int kDenseColumns = 8;   // outputs per group of the inference MLP, two lane blocks at once
+constexpr int64_t kDenseRows = 1 << 30;  // inputs per pass of the inference MLP (all)
 constexpr int kOuterA = 4, kOuterB = 4, kOuterB1 = 4;  // per-lane outer-product tiles
 constexpr char kInstructionSet[] = "AVX-512";
 #elif defined(__AVX__)
@@ -91,6 +92,7 @@ constexpr int kColumnGroup = 4;
 constexpr int kTileRows = 6;
 constexpr int kTileVectors = 2;    // 6 x 16 floats: 12 of the 16 AVX registers
 constexpr int kDenseColumns = 2;
+constexpr int64_t kDenseRows = 64;
 constexpr int kOuterA = 2, kOuterB = 2, kOuterB1 = 1;
 #if defined(__AVX2__)
 constexpr char kInstructionSet[] = "AVX2";
@@ -103,6 +105,7 @@ constexpr int kColumnGroup = 2;
 constexpr int kTileRows = 6;
 constexpr int kTileVectors = 2;    // 6 x 8 floats: 12 of the 16 SSE registers
 constexpr int kDenseColumns = 1;
+constexpr int64_t kDenseRows = 64;
 constexpr int kOuterA = 1, kOuterB = 2, kOuterB1 = 1;
 constexpr char kInstructionSet[] = "SSE/NEON (128-bit)";
 #endif
@@ -235,7 +238,7 @@ inline v16 Splat<v16>(float a) {
 // iterations in float64: 2.2e-8; evaluated in float32: within 3.0e-7 of tanh, about 2.5 ulp).
 // The result is clamped to [-1, 1] so that 1 - tanh^2 is never negative.
 template <typename V>
-inline V Tanh(V x) {
+__attribute__((always_inline)) inline V Tanh(V x) {
   const V limit = Splat<V>(9.0f);
   x = Select(x > limit, limit, x);
   x = Select(x < -limit, -limit, x);
@@ -258,7 +261,7 @@ inline V Tanh(V x) {
 }
 
 template <bool kRelu, typename V>
-inline V Activate(V x) {
+__attribute__((always_inline)) inline V Activate(V x) {
   if constexpr (kRelu) {
     const V zero = {};
     return Select(x > zero, x, zero);
@@ -269,7 +272,7 @@ inline V Activate(V x) {
 
 // d activation / d input, from the activation's output y.
 template <bool kRelu, typename V>
-inline V Slope(V y) {
+__attribute__((always_inline)) inline V Slope(V y) {
   if constexpr (kRelu) {
     const V zero = {};
     return Select(y > zero, Splat<V>(1.0f), zero);
@@ -1233,34 +1236,47 @@ constexpr int64_t kInferenceChunk = 32;  // samples per work item
 
 // y[j] = act(b[j] + sum_k x[k] W[k][j]) for j < N (a multiple of 16), for two lane blocks a and b
 // at once (32 samples): each weight, broadcast once, feeds both blocks, which halves the weight
-// traffic per multiply-add. W is [K, ldw] row-major.
+// traffic per multiply-add. W is [K, ldw] row-major. The inputs are taken kDenseRows at a time
+// (all at once with AVX-512), the partial sums kept in y between them, so that the inputs and the
+// weight rows read for one block of inputs stay in L1 (with AVX2's narrower column groups the
+// inputs are read N / 2 times; 2 x K x 64 bytes of them did not fit). Each output's terms are
+// added in the order of k either way.
 template <int kActivation>  // 0: none, 1: tanh, 2: relu
 void DenseLanes(const v16* xa, const v16* xb, int64_t K, const float* W, int64_t ldw, const float* b, int64_t N,
                 v16* ya, v16* yb) {
   constexpr int kCols = kDenseColumns;
-  for (int64_t j0 = 0; j0 < N; j0 += kCols) {
-    v16 acc_a[kCols], acc_b[kCols];
-    for (int j = 0; j < kCols; ++j) acc_a[j] = acc_b[j] = Splat<v16>(b[j0 + j]);
-    for (int64_t k = 0; k < K; ++k) {
-      const v16 xka = xa[k], xkb = xb[k];
-      const float* w = W + k * ldw + j0;
+  for (int64_t k0 = 0; k0 < K; k0 += kDenseRows) {
+    const int64_t k1 = std::min<int64_t>(K, k0 + kDenseRows);
+    const bool first = k0 == 0, last = k1 == K;
+    for (int64_t j0 = 0; j0 < N; j0 += kCols) {
+      v16 acc_a[kCols], acc_b[kCols];
       for (int j = 0; j < kCols; ++j) {
-        acc_a[j] += xka * w[j];
-        acc_b[j] += xkb * w[j];
+        acc_a[j] = first ? Splat<v16>(b[j0 + j]) : ya[j0 + j];
+        acc_b[j] = first ? Splat<v16>(b[j0 + j]) : yb[j0 + j];
       }
-    }
-    for (int j = 0; j < kCols; ++j) {
-      v16 va = acc_a[j], vb = acc_b[j];
-      if constexpr (kActivation == 1) {
-        va = Activate<false>(va);
-        vb = Activate<false>(vb);
+      for (int64_t k = k0; k < k1; ++k) {
+        const v16 xka = xa[k], xkb = xb[k];
+        const float* w = W + k * ldw + j0;
+        for (int j = 0; j < kCols; ++j) {
+          acc_a[j] += xka * w[j];
+          acc_b[j] += xkb * w[j];
+        }
       }
-      if constexpr (kActivation == 2) {
-        va = Activate<true>(va);
-        vb = Activate<true>(vb);
+      for (int j = 0; j < kCols; ++j) {
+        v16 va = acc_a[j], vb = acc_b[j];
+        if (last) {
+          if constexpr (kActivation == 1) {
+            va = Activate<false>(va);
+            vb = Activate<false>(vb);
+          }
+          if constexpr (kActivation == 2) {
+            va = Activate<true>(va);
+            vb = Activate<true>(vb);
+          }
+        }
+        ya[j0 + j] = va;
+        yb[j0 + j] = vb;
       }
-      ya[j0 + j] = va;
-      yb[j0 + j] = vb;
     }
   }
 }
