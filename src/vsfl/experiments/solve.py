@@ -5,12 +5,20 @@ Candidates are plans a policy could play: clicks on the decision grid (every
 times, with 0, 1, ... `max_clicks` clicks. All candidates of a click count are simulated as
 batches on the JAX backend; the answer is a solving plan with the fewest clicks, then the
 earliest solve time. It is confirmed on the pymunk reference.
+
+With ``stop_at_first`` (existence is all that is asked, `vsfl headroom`) the search stops at the
+first plan, in candidate order, that solves on the JAX backend and is confirmed on pymunk
+(fewest clicks still come first; within a click count, the earliest candidate, not the earliest
+solve). ``time_budget_s`` bounds the search: it stops between batches once the budget is spent.
+`Solution.searched_clicks` says how far the search got: every plan with at most that many clicks
+was simulated (-1: not even the empty plan).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
+import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -25,10 +33,17 @@ DECISION_S = C.FRAME_SKIP * C.ACTION_REPEAT / C.PHYSICS_FPS
 
 @dataclasses.dataclass
 class Solution:
+    """plan: the solving plan found (None: none); result / reference: its run on the JAX backend
+    and on pymunk; candidates_tried: plans simulated; searched_clicks: every plan with at most
+    this many clicks was simulated (-1: none); cut: the time budget ended the search before
+    `max_clicks` was searched through (or before a plan was found)."""
+
     plan: list[list[float]] | None
     result: PlanResult | None
     reference: PlanResult | None
     candidates_tried: int
+    searched_clicks: int = -1
+    cut: bool = False
 
     def to_json(self) -> dict:
         return {
@@ -36,6 +51,8 @@ class Solution:
             "jax": None if self.result is None else self.result.to_json(),
             "pymunk": None if self.reference is None else self.reference.to_json(),
             "candidates_tried": self.candidates_tried,
+            "searched_clicks": self.searched_clicks,
+            "cut": self.cut,
         }
 
 
@@ -47,36 +64,63 @@ def candidate_plans(level: Level, clicks: int) -> Iterator[list[list[float]]]:
             yield [[t, b] for t, b in zip(when, blocks)]
 
 
+def _batches(level: Level, clicks: int, batch_size: int) -> Iterator[list]:
+    """The plans with `clicks` clicks in candidate order, `batch_size` at a time (a partial batch
+    is padded by `simulate_plans_jax` to a power of two, full ones to `batch_size`)."""
+    batch: list = []
+    for plan in candidate_plans(level, clicks):
+        batch.append(plan)
+        if len(batch) == batch_size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
 def search_solution(level: Level, max_clicks: int = 2, batch_size: int = 1024,
-                    progress: Callable[[int], None] | None = None) -> Solution:
-    """The best solving plan with at most `max_clicks` clicks (see the module docstring)."""
+                    progress: Callable[[int], None] | None = None, *, stop_at_first: bool = False,
+                    time_budget_s: float | None = None, max_confirmations: int = 8) -> Solution:
+    """The best solving plan with at most `max_clicks` clicks (see the module docstring), or
+    with `stop_at_first` the first one confirmed on pymunk (at most `max_confirmations` JAX
+    solvers are replayed on pymunk; when none of them is confirmed the first JAX solver is
+    returned, its `reference` unsolved). `time_budget_s`: stop between batches once spent."""
     level.check()
-    tried = 0
+    deadline = None if time_budget_s is None else time.perf_counter() + time_budget_s
+    tried, searched, confirmations = 0, -1, 0
+    unconfirmed: tuple[list, PlanResult, PlanResult] | None = None
     for clicks in range(max_clicks + 1):
         best: tuple[float, list, PlanResult] | None = None
-        batch: list = []
-
-        def flush(batch: list) -> None:
-            nonlocal best, tried
-            if not batch:
-                return
-            for plan, result in zip(batch, simulate_plans_jax(level, batch, pad_to=batch_size)):
-                if result.solved and (best is None or result.time_s < best[0]):
+        for batch in _batches(level, clicks, batch_size):
+            if deadline is not None and time.perf_counter() > deadline:
+                if unconfirmed is not None:
+                    return Solution(*unconfirmed, tried, searched, cut=True)
+                if best is not None:  # the best of the click count's plans simulated so far
+                    _, plan, result = best
+                    return Solution(plan, result, simulate_plan_pymunk(level, plan), tried, searched, cut=True)
+                return Solution(None, None, None, tried, searched, cut=True)
+            for plan, result in zip(batch, simulate_plans_jax(level, batch, pad_to=batch_size if len(batch) == batch_size else None)):
+                if not result.solved:
+                    continue
+                if stop_at_first and confirmations < max_confirmations:
+                    confirmations += 1
+                    reference = simulate_plan_pymunk(level, plan)
+                    if reference.solved:
+                        return Solution(plan, result, reference, tried + len(batch), clicks - 1)
+                    unconfirmed = unconfirmed or (plan, result, reference)
+                if best is None or result.time_s < best[0]:
                     best = (result.time_s, plan, result)
             tried += len(batch)
             if progress:
                 progress(len(batch))
-            batch.clear()
-
-        for plan in candidate_plans(level, clicks):
-            batch.append(plan)
-            if len(batch) == batch_size:
-                flush(batch)
-        flush(batch)
-        if best is not None:
+        searched = clicks
+        if stop_at_first and unconfirmed is not None and confirmations >= max_confirmations:
+            return Solution(*unconfirmed, tried, searched)
+        if best is not None and not stop_at_first:
             _, plan, result = best
-            return Solution(plan, result, simulate_plan_pymunk(level, plan), tried)
-    return Solution(None, None, None, tried)
+            return Solution(plan, result, simulate_plan_pymunk(level, plan), tried, clicks)
+    if unconfirmed is not None:
+        return Solution(*unconfirmed, tried, searched)
+    return Solution(None, None, None, tried, searched)
 
 
 def count_candidates(level: Level, max_clicks: int) -> int:

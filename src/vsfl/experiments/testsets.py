@@ -114,7 +114,7 @@ def load_level_set(spec: str) -> LevelSet:
         pool = load_levels(str(path))
         stem = path.name.removesuffix(".jsonl").removesuffix(".json")
         return level_set(stem, [(f"{stem}-{i:04d}", level) for i, level in enumerate(pool.levels)])
-    if spec in KNOWN_SUITES or (suites_dir() / f"{spec}.json").is_file():
+    if spec in KNOWN_SUITES or (not spec.endswith(".headroom") and (suites_dir() / f"{spec}.json").is_file()):
         return level_set(spec, load_suite(spec))
     if spec == DEFAULT_POOL:
         return load_level_set(str(default_pool_path()))

@@ -14,8 +14,11 @@ A suite file ``vsfl/data/suites/<suite>.json`` is one JSON object::
 Known suites: procedural-shift and procedural-rotate (Appendix B, remade by
 ``python -m vsfl.generators.suites --regenerate procedural``), handmade (15 adversarial levels
 with a solving plan each, ``--regenerate handmade``), and vlm-shift / vlm-rotate (made by the
-VLM pipeline, `vsfl.generators.vlm`, with `write_suite`). Any other ``*.json`` in the folder in
-this format is listed and loadable too.
+VLM pipeline, `vsfl.generators.vlm`, with `write_suite`), and dr-fresh (200 fresh draws of the
+``random`` generator that DR trains on, seed `DR_FRESH_SEED`: the in-distribution set,
+``--regenerate dr-fresh``). Any other ``*.json`` in the folder in this format is listed and
+loadable too, except the ``<suite>.headroom.json`` files beside the suites
+(`vsfl.experiments.headroom`).
 """
 
 from __future__ import annotations
@@ -37,6 +40,7 @@ from vsfl.game.level import InvalidLevel, Level, LevelFormatError
 SUITE_FORMAT = "vsfl-suite/1"
 REGENERATE_PROCEDURAL = "python -m vsfl.generators.suites --regenerate procedural"
 REGENERATE_HANDMADE = "python -m vsfl.generators.suites --regenerate handmade"
+REGENERATE_DR_FRESH = "python -m vsfl.generators.suites --regenerate dr-fresh"
 
 KNOWN_SUITES: dict[str, str] = {
     "procedural-shift": REGENERATE_PROCEDURAL,
@@ -44,12 +48,19 @@ KNOWN_SUITES: dict[str, str] = {
     "handmade": REGENERATE_HANDMADE,
     "vlm-shift": "the VLM pipeline (vsfl.generators.vlm), prompted to shift blocks",
     "vlm-rotate": "the VLM pipeline (vsfl.generators.vlm), prompted to rotate blocks",
+    "dr-fresh": REGENERATE_DR_FRESH,
 }
 """Suite name -> how its file is made (shown when the file is missing)."""
 
 PROCEDURAL_SEEDS = {"procedural-shift": 1001, "procedural-rotate": 1002}
 PROCEDURAL_COUNT = 100
 COORDINATE_DECIMALS = 2
+DR_FRESH_GENERATOR = "random"
+"""The generator DR (and PLR, ACCEL, SFL) draw training levels from (`vsfl.curriculum.registry`)."""
+DR_FRESH_SEED = 3001
+DR_FRESH_COUNT = 200
+SIDECAR_SUFFIXES = (".headroom.json",)
+"""Files beside the suites that are not suites (`vsfl.experiments.headroom`)."""
 """Suite files store coordinates rounded to 0.01 px (the canonical precision of `Level`)."""
 
 
@@ -72,6 +83,11 @@ def suites_dir() -> Path:
 
 def suite_path(name: str, directory: Path | None = None) -> Path:
     return (directory or suites_dir()) / f"{name}.json"
+
+
+def _suite_file_names() -> list[str]:
+    """Stems of the suite files in the folder (sidecar files such as headroom left out)."""
+    return [p.stem for p in suites_dir().glob("*.json") if not p.name.endswith(SIDECAR_SUFFIXES)]
 
 
 def _read(path: Path, name: str) -> dict[str, Any]:
@@ -99,7 +115,7 @@ def read_suite(name: str) -> dict[str, Any]:
     if not path.is_file():
         if name in KNOWN_SUITES:
             raise UserError(f"suite {name} is not present ({path} is missing); it is made by {KNOWN_SUITES[name]}")
-        known = sorted(set(KNOWN_SUITES) | {p.stem for p in suites_dir().glob("*.json")})
+        known = sorted(set(KNOWN_SUITES) | set(_suite_file_names()))
         raise UserError(f"unknown suite {name!r}; known: {', '.join(known)}")
     return _read(path, name)
 
@@ -129,7 +145,7 @@ def suite_levels(name: str) -> list[Level]:
 
 def list_suites() -> list[SuiteInfo]:
     """Every known suite (present or not) and every other suite file in the folder, by name."""
-    names = list(KNOWN_SUITES) + sorted(p.stem for p in suites_dir().glob("*.json") if p.stem not in KNOWN_SUITES)
+    names = list(KNOWN_SUITES) + sorted(n for n in _suite_file_names() if n not in KNOWN_SUITES)
     infos = []
     for name in names:
         path = suite_path(name)
@@ -246,6 +262,38 @@ def regenerate_procedural(directory: Path | None = None, count: int = PROCEDURAL
     return paths
 
 
+# --------------------------------------------------------------------------- dr-fresh
+DR_FRESH_DESCRIPTION = (
+    "Fresh domain-randomisation levels: 200 draws of the 'random' generator (thesis §5.1: each object "
+    "of the template moved with probability 0.3 by up to 100 px), the generator DR, PLR, ACCEL and SFL "
+    "train on, under a seed of their own (level i = draw i of seed 3001; training draws from other keys). "
+    "Success here is in-distribution success for DR."
+)
+
+
+def dr_fresh_entries(count: int = DR_FRESH_COUNT) -> list[dict[str, Any]]:
+    """The entries of dr-fresh: level i is draw i of `DR_FRESH_SEED`
+    (`sample_levels(DR_FRESH_GENERATOR, DR_FRESH_SEED, count)`), rounded to 0.01 px."""
+    from vsfl.generators.registry import sample_levels
+
+    width = max(3, len(str(count - 1)))
+    return [{"name": f"dr-fresh-{i:0{width}d}", "level": round_level(level).check()}
+            for i, level in enumerate(sample_levels(DR_FRESH_GENERATOR, DR_FRESH_SEED, count))]
+
+
+def regenerate_dr_fresh(directory: Path | None = None, count: int = DR_FRESH_COUNT) -> Path:
+    """Write dr-fresh (`count` levels). Returns the path."""
+    import jax
+
+    import vsfl
+
+    made_by = {"command": REGENERATE_DR_FRESH, "generator": DR_FRESH_GENERATOR, "seed": DR_FRESH_SEED,
+               "count": count, "keys": "level i = generator(jax.random.fold_in(jax.random.key(seed), i))",
+               "rounding": f"coordinates rounded to {COORDINATE_DECIMALS} decimals",
+               "vsfl_version": getattr(vsfl, "__version__", "unknown"), "jax_version": jax.__version__}
+    return write_suite("dr-fresh", DR_FRESH_DESCRIPTION, made_by, dr_fresh_entries(count), directory)
+
+
 VLM_SUITE_DESCRIPTIONS = {
     "vlm-shift": "VLM-generated Shift (§4.4): the VLM asked to make new levels by shifting the example's blocks",
     "vlm-rotate": "VLM-generated Rotate (§4.4): the VLM asked to make new levels by rotating the example's blocks",
@@ -280,11 +328,11 @@ def suite_from_pool(name: str, pool_path: Path, directory: Path | None = None) -
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m vsfl.generators.suites --regenerate procedural|handmade|all [--out-dir DIR]`` or
+    """``python -m vsfl.generators.suites --regenerate procedural|handmade|dr-fresh|all [--out-dir DIR]`` or
     ``--from-pool NAME POOL.jsonl`` (freeze a VLM pool as a suite)."""
     parser = argparse.ArgumentParser(prog="python -m vsfl.generators.suites", description=__doc__.splitlines()[0])
     group = parser.add_mutually_exclusive_group(required=True)
-    group.add_argument("--regenerate", choices=["procedural", "handmade", "all"])
+    group.add_argument("--regenerate", choices=["procedural", "handmade", "dr-fresh", "all"])
     group.add_argument("--from-pool", nargs=2, metavar=("NAME", "POOL"), help="freeze a VLM pool file as suite NAME")
     parser.add_argument("--out-dir", type=Path, default=None, help="write here instead of the package folder")
     parser.add_argument("--count", type=int, default=PROCEDURAL_COUNT, help="levels per procedural suite")
@@ -300,6 +348,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             from vsfl.generators.handmade import regenerate_handmade
 
             paths.append(regenerate_handmade(args.out_dir))
+        if args.regenerate in ("dr-fresh", "all"):
+            paths.append(regenerate_dr_fresh(args.out_dir))
     except UserError as exc:
         print(f"vsfl: error: {exc}", file=sys.stderr)
         return 2

@@ -54,7 +54,9 @@ class SampleComplexity:
     successes: (n_levels,) int successes out of `rollouts` (-1 for a skipped level);
     backend: per level "jax", "pymunk" or None (skipped); skipped: level index -> reason;
     outcomes: totals per `OUTCOMES` name over the JAX levels; mean_decisions: decisions played
-    per JAX episode before it was decided (early stopping included); seconds: wall time.
+    per JAX episode before it was decided (early stopping included); seconds: wall time;
+    first_success: (n_levels,) the first rollout index that succeeded on the JAX backend (-1:
+    none, or a level not played there), so that its actions can be replayed (`random_action`).
     """
 
     rollouts: int
@@ -66,6 +68,7 @@ class SampleComplexity:
     mean_decisions: float
     seconds: float
     compile_seconds: float = 0.0
+    first_success: np.ndarray | None = None
 
     @property
     def grounded(self) -> np.ndarray:
@@ -224,6 +227,7 @@ def random_policy_success(
         else:
             skipped[i] = reason
     successes = np.full(len(levels), -1, np.int64)
+    first_success = np.full(len(levels), -1, np.int64)
     backend: list[str | None] = [None] * len(levels)
     outcomes = {name: 0 for code, name in OUTCOMES.items() if code != PENDING}
     mean_decisions = float("nan")
@@ -251,7 +255,9 @@ def random_policy_success(
             if path is not None:
                 _save_checkpoint(path, digest, outcome, decisions, done)
         for k, i in enumerate(jax_index):
-            successes[i] = int(np.sum(np.isin(outcome[k], SUCCESS_CODES)))
+            solved = np.isin(outcome[k], SUCCESS_CODES)
+            successes[i] = int(np.sum(solved))
+            first_success[i] = int(np.argmax(solved)) if solved.any() else -1
             backend[i] = "jax"
         outcomes = {name: int(np.sum(outcome == code)) for code, name in OUTCOMES.items() if code != PENDING}
         mean_decisions = float(decisions.mean())
@@ -274,4 +280,5 @@ def random_policy_success(
         mean_decisions=mean_decisions,
         seconds=time.perf_counter() - start,
         compile_seconds=compile_seconds,
+        first_success=first_success,
     )
