@@ -46,7 +46,7 @@ def _register_commands() -> None:
 _register_commands()
 
 
-SIMULATION_ONLY_COMMANDS = {"simulate", "solve", "validate", "render", "suites", "ground"}
+SIMULATION_ONLY_COMMANDS = {"simulate", "solve", "validate", "render", "suites", "ground", "headroom"}
 """Commands that never train: they may use XLA:CPU's faster scheduler (see `vsfl._jax_setup`)."""
 SIMULATION_ONLY_BENCHES = {"sim", "parity", "ground"}
 

@@ -171,10 +171,13 @@ def simulate_plans_jax(
     solver_iterations: int = C.SOLVER_ITERATIONS,
     contact_slots: int = 2,
     pad_to: int | None = None,
+    click_width: int | None = None,
 ) -> list[PlanResult]:
     """Simulate many plans as one batch on the JAX backend. `level` is one level for all
     plans or one level per plan. `pad_to` fixes the compiled batch size (callers that make
-    many calls pass their batch size). Raises `UserError` when the backend cannot run a level."""
+    many calls pass their batch size); `click_width` the compiled number of click slots (callers
+    whose plans vary in length pass their longest). Raises `UserError` when the backend cannot
+    run a level."""
     levels = [level] * len(plans) if isinstance(level, Level) else list(level)
     if len(levels) != len(plans):
         raise ValueError(f"{len(levels)} levels for {len(plans)} plans")
@@ -189,7 +192,7 @@ def simulate_plans_jax(
         raise UserError(str(exc)) from None
     # Pad the batch (to a power of two up to 1024, then to a multiple of 1024) and the clicks
     # (to at least two), so that repeated calls reuse a few compiled shapes.
-    width = max(2, max(len(p) for p in parsed))
+    width = max(2, max(len(p) for p in parsed), click_width or 0)
     padded = max(8, 1 << (len(plans) - 1).bit_length()) if len(plans) <= 1024 else -(-len(plans) // 1024) * 1024
     if pad_to is not None:
         padded = max(pad_to, len(plans))
