@@ -1,8 +1,11 @@
 """`vsfl suites`: list the frozen test suites with their level counts; draw contact sheets.
 
-    vsfl suites                         a table: suite, present, levels, how it is made
+    vsfl suites                         a table: suite, present, levels, headroom file, how it is made
     vsfl suites --sheet DIR             also DIR/<suite>.png, one contact sheet per present suite
     vsfl suites --suite handmade --sheet DIR   only the named suite(s)
+
+The files are remade by ``python -m vsfl.generators.suites --regenerate procedural|handmade|dr-fresh``
+(the VLM suites by the VLM pipeline) and their headroom files by ``vsfl headroom``.
 """
 
 from __future__ import annotations
@@ -20,8 +23,8 @@ def suites(
     columns: Annotated[int, typer.Option(min=1, help="Contact sheet columns.")] = 10,
     tile: Annotated[int, typer.Option(min=32, help="Contact sheet tile size in pixels.")] = 150,
 ) -> None:
-    """List the test suites (procedural-shift, procedural-rotate, handmade, vlm-shift, vlm-rotate)
-    with their level counts, and optionally draw them."""
+    """List the test suites (procedural-shift, procedural-rotate, handmade, vlm-shift, vlm-rotate,
+    dr-fresh) with their level counts and headroom files, and optionally draw them."""
     from rich.console import Console
     from rich.table import Table
 
@@ -37,11 +40,11 @@ def suites(
         infos = [info for info in infos if info.name in suite]
     console = Console()
     table = Table(title="vsfl test suites")
-    for column in ("suite", "present", "levels", "made by"):
+    for column in ("suite", "present", "levels", "headroom", "made by"):
         table.add_column(column, justify="right" if column == "levels" else "left")
     for info in infos:
         table.add_row(info.name, "yes" if info.present else "no", str(info.count) if info.present else "-",
-                      info.made_by)
+                      _headroom_status(info.name) if info.present else "-", info.made_by)
     console.print(table)
     if sheet is not None:
         sheet.mkdir(parents=True, exist_ok=True)
@@ -51,6 +54,21 @@ def suites(
                 continue
             path = write_contact_sheet(info.name, sheet / f"{info.name}.png", columns=columns, tile_size=tile)
             console.print(f"wrote {path}")
+
+
+def _headroom_status(name: str) -> str:
+    """"current", "stale" (the suite changed since `vsfl headroom` ran), "incomplete" or "missing"."""
+    from vsfl.errors import UserError
+    from vsfl.experiments import headroom
+    from vsfl.experiments.testsets import load_level_set
+
+    try:
+        found, why = headroom.lookup(load_level_set(name))
+    except UserError:
+        return "-"
+    if found is not None:
+        return "current"
+    return "missing" if why is None else ("stale" if "stale" in why else "incomplete")
 
 
 def register(app: typer.Typer) -> None:

@@ -182,7 +182,10 @@ def evaluate_checkpoint(path: str | Path, sets: Sequence[LevelSet], episodes: in
                         seed: int = 0, notes: Sequence[str] = ()) -> dict[str, Any]:
     """Evaluate every lane of a checkpoint (a run folder's latest, or one checkpoint folder) on
     `sets`. Returns the result object `write_result` stores (checkpoint, iteration, lanes, their
-    step counters, per set: level names, per-lane per-level success, summary)."""
+    step counters, per set: level names, content hash, per-lane per-level success, summary, and
+    the set's headroom -- random-policy success and solvable share, None when no headroom file
+    matches the set, `vsfl.experiments.headroom`)."""
+    from vsfl.experiments import headroom
     from vsfl.ppo import checkpoint
 
     config, networks, params, run_info = checkpoint.load_policy(path)
@@ -191,6 +194,7 @@ def evaluate_checkpoint(path: str | Path, sets: Sequence[LevelSet], episodes: in
     lanes = int(jax.tree.leaves(params)[0].shape[0])
     evaluator = Evaluator(networks, config.env_params(), sets, episodes=episodes, greedy=greedy)
     success = evaluator(params, jax.random.PRNGKey(seed))
+    reference, stale = headroom.summaries(sets)
     return {
         "checkpoint": str(root / str(iteration)),
         "iteration": iteration,
@@ -202,9 +206,11 @@ def evaluate_checkpoint(path: str | Path, sets: Sequence[LevelSet], episodes: in
         "greedy": greedy,
         "devices": evaluator.devices,
         "seed": seed,
-        "notes": list(notes),
-        "sets": {s.name: {"levels": s.names, "success": success[s.name].round(4).tolist()} for s in sets},
+        "notes": list(notes) + stale,
+        "sets": {s.name: {"levels": s.names, "hash": s.content_hash(), "success": success[s.name].round(4).tolist()}
+                 for s in sets},
         "summary": summarise(success),
+        "headroom": reference,
     }
 
 
@@ -224,15 +230,22 @@ def write_result(out_dir: str | Path, result: dict[str, Any]) -> list[Path]:
 
 
 def result_table(result: dict[str, Any]):
-    """A rich Table: set, levels, success mean +- standard error over lanes, per-lane means."""
+    """A rich Table: set, levels, success mean +- standard error over lanes, the set's random
+    policy and solvable share (headroom; n/a without a matching headroom file), per-lane means."""
     from rich.table import Table
 
     lanes = len(result["lanes"])
     mode = "greedy" if result["greedy"] else f"{result['episodes']} stochastic episodes per level"
-    table = Table(title=f"zero-shot success ({mode}; {lanes} lane(s); checkpoint {result['iteration']})")
-    for column in ("set", "levels", "success", "± s.e.", "per lane"):
+    table = Table(title=f"zero-shot success ({mode}; {lanes} lane(s); checkpoint {result['iteration']})",
+                  caption="random policy: uniform random actions (the floor); solvable >=: share of levels with a "
+                          "known solving plan (the ceiling is at least this); n/a: no headroom file for the set")
+    for column in ("set", "levels", "success", "± s.e.", "random policy", "solvable ≥", "per lane"):
         table.add_column(column, justify="left" if column in ("set", "per lane") else "right")
+    reference = result.get("headroom") or {}
     for name, summary in result["summary"].items():
+        h = reference.get(name)
         table.add_row(name, str(len(result["sets"][name]["levels"])), f"{100 * summary['mean']:.1f}%",
-                      f"{100 * summary['se']:.1f}", " ".join(f"{100 * v:.0f}%" for v in summary["per_lane"]))
+                      f"{100 * summary['se']:.1f}", "n/a" if h is None else f"{100 * h['random_policy']:.1f}%",
+                      "n/a" if h is None else f"{100 * h['solvable']:.1f}%",
+                      " ".join(f"{100 * v:.0f}%" for v in summary["per_lane"]))
     return table

@@ -30,6 +30,7 @@ from vsfl import __version__
 from vsfl.curriculum.common import make_pool_source
 from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
+from vsfl.experiments import headroom
 from vsfl.experiments.loop import RUN_FILE, Program, progress_of, run_loop
 from vsfl.experiments.presets import budget_config, get_preset
 from vsfl.experiments.tensorboard import following
@@ -235,6 +236,8 @@ class FinetuneEvalHook:
         self.level_names, self.set_of = levels.names, _set_of_levels(levels, spec.level_specs)
         self.path = Path(run_dir) / ev.EVAL_FILE
         self.lanes, self.every, self.console = lanes, spec.eval_every, console
+        found = headroom.for_set(levels)
+        self.headroom = None if found is None else found.summary()
         self.last = 0
 
     def __call__(self, state: TrainState, iteration: int, finished: bool) -> None:
@@ -258,7 +261,8 @@ class FinetuneEvalHook:
             rates = success["finetune"].mean(axis=1)
             steps = sum(progress["train_steps"]) // max(len(self.lanes), 1)
             self.console.print(f"eval @ iteration {iteration} ({steps:,} train steps/lane): fine-tuning levels "
-                               f"{100 * rates.mean():.1f}% (lanes {' '.join(f'{100 * r:.0f}%' for r in rates)})")
+                               f"{100 * rates.mean():.1f}% (lanes {' '.join(f'{100 * r:.0f}%' for r in rates)}; "
+                               f"{headroom.describe(self.headroom)})")
 
 
 def _set_of_levels(levels: LevelSet, specs: list[str]) -> list[str]:

@@ -7,7 +7,8 @@ For every level of a set, two reference figures that every success rate is read 
   `vsfl.grounding.sample_complexity.random_policy_success`, same action keys (level index =
   position in the set, `seed`). A policy at this rate has learned nothing.
 * **solvable** -- ``"yes"`` when a click sequence a policy can play is known to solve the
-  level, else ``"unknown"``. ``"yes"`` is backed by one of these (`evidence`):
+  level, ``"no"`` when the search covered every action sequence a policy can play and none
+  solves, else ``"unknown"``. ``"yes"`` is backed by one of these (`evidence`):
 
   - ``"search"``: the bounded plan search (`vsfl.experiments.solve.search_solution` with
     ``stop_at_first``: 0, 1, ... `max_clicks` clicks on the 0.4 s decision grid, distinct
@@ -19,14 +20,19 @@ For every level of a set, two reference figures that every success rate is read 
     (the game the policies are evaluated on). The first such rollout's clicks are replayed as a
     plan, shortened while it still solves on the JAX simulator, and kept when pymunk confirms it.
 
-  ``"no"`` is never written: the search does not cover everything a policy can play (repeated
-  clicks on a spot, more clicks than `max_clicks`). `searched_clicks` says how far it got:
-  every plan with at most that many clicks was simulated without a confirmed solution
-  (`max_clicks` 2 is exhaustive for plans of <= 2 clicks; for a "yes" found by search the plan
-  has ``searched_clicks + 1`` clicks).
+  ``"no"`` needs `solve.covers_every_policy`: the search was not cut, reached as many clicks
+  as the level has eliminable blocks, and no eliminable block contains another one's centre
+  (so clicking a spot twice, or more often than there are blocks, changes nothing). It is a
+  statement about the JAX game (the plan simulator runs the training env's physics, same
+  parameters); pymunk is not asked. Otherwise the level stays ``"unknown"``: the search does
+  not cover repeated clicks on a spot or more clicks than `max_clicks`. `searched_clicks` says
+  how far it got: every plan with at most that many clicks was simulated without a confirmed
+  solution (`max_clicks` 2 is exhaustive for plans of <= 2 clicks; for a "yes" found by search
+  the plan has ``searched_clicks + 1`` clicks); `search_exhaustive` whether that covered
+  everything a policy can play.
 
 The share of "yes" is a lower bound on the achievable success rate of the set (the ceiling is
-at least that); the random rate is the floor.
+at least that; 1 - share "no" is an upper bound); the random rate is the floor.
 
 Files: ``vsfl/data/suites/<suite>.headroom.json`` beside each suite (`vsfl headroom`), with
 the suite's `LevelSet.content_hash`: `for_set` returns None (and `lookup` says why) when no file
@@ -47,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from vsfl.experiments.solve import DECISION_S, search_solution
+from vsfl.experiments.solve import DECISION_S, covers_every_policy, search_solution
 from vsfl.experiments.testsets import LevelSet
 from vsfl.game.level import Level
 from vsfl.game.plans import simulate_plan_pymunk, simulate_plans_jax
@@ -59,7 +65,7 @@ DEFAULT_MAX_CLICKS = 2
 DEFAULT_TIME_BUDGET_S = 120.0
 DEFAULT_SEED = 0
 COMMAND = "vsfl headroom"
-YES, UNKNOWN = "yes", "unknown"
+YES, NO, UNKNOWN = "yes", "no", "unknown"
 SEARCH, SEARCH_JAX_ONLY, RANDOM_POLICY = "search", "search (jax only)", "random policy"
 
 ProgressFactory = Callable[[str, int, str], Callable[[int], None]]
@@ -83,7 +89,7 @@ class Headroom:
     """A headroom file matched to a set: per-level arrays in the set's level order.
 
     random_success: (n,) float, the random policy's success rate; solvable: (n,) bool, "yes";
-    data: the file's JSON."""
+    unsolvable: (n,) bool, "no" (the rest is "unknown"); data: the file's JSON."""
 
     name: str
     suite_hash: str
@@ -91,6 +97,11 @@ class Headroom:
     random_success: np.ndarray
     solvable: np.ndarray
     data: dict
+    unsolvable: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.unsolvable is None:
+            self.unsolvable = np.zeros_like(self.solvable, dtype=bool)
 
     @property
     def random_mean(self) -> float:
@@ -102,13 +113,18 @@ class Headroom:
         return float(self.solvable.mean())
 
     @property
+    def unsolvable_share(self) -> float:
+        """Share of levels with solvable "no"."""
+        return float(self.unsolvable.mean())
+
+    @property
     def unknown_share(self) -> float:
-        return 1.0 - self.solvable_share
+        return 1.0 - self.solvable_share - self.unsolvable_share
 
     def summary(self) -> dict[str, Any]:
-        """{random_policy, solvable, unknown, levels, suite_hash}: what the tables show."""
-        return {"random_policy": self.random_mean, "solvable": self.solvable_share, "unknown": self.unknown_share,
-                "levels": len(self.names), "suite_hash": self.suite_hash}
+        """{random_policy, solvable, no, unknown, levels, suite_hash}: what the tables show."""
+        return {"random_policy": self.random_mean, "solvable": self.solvable_share, "no": self.unsolvable_share,
+                "unknown": self.unknown_share, "levels": len(self.names), "suite_hash": self.suite_hash}
 
 
 def read(path: Path) -> dict | None:
@@ -126,7 +142,8 @@ def _headroom_of(data: dict) -> Headroom:
     levels = data["levels"]
     return Headroom(name=str(data["suite"]), suite_hash=str(data["suite_hash"]), names=[e["name"] for e in levels],
                     random_success=np.array([e["random_success"] for e in levels], float),
-                    solvable=np.array([e["solvable"] == YES for e in levels], bool), data=data)
+                    solvable=np.array([e["solvable"] == YES for e in levels], bool), data=data,
+                    unsolvable=np.array([e["solvable"] == NO for e in levels], bool))
 
 
 def for_name(name: str, content_hash: str | None, directory: Path | None = None) -> tuple[Headroom | None, str | None]:
@@ -146,23 +163,86 @@ def for_name(name: str, content_hash: str | None, directory: Path | None = None)
     return _headroom_of(data), None
 
 
+def for_hash(content_hash: str | None, name: str | None = None,
+             directory: Path | None = None) -> Headroom | None:
+    """The complete headroom file computed for the levels of hash `content_hash`, whatever set
+    name they were evaluated under (`name`'s own file is tried first); None when there is none.
+    This is how figures drawn from run folders find it: the runs record their sets' hashes."""
+    from vsfl.generators.suites import suites_dir
+
+    if content_hash is None:
+        return None
+    if name is not None:
+        found, _ = for_name(name, content_hash, directory)
+        if found is not None:
+            return found
+    for path in sorted((directory or suites_dir()).glob(f"*{SUFFIX}")):
+        data = read(path)
+        if data is not None and data.get("suite_hash") == content_hash and data.get("complete"):
+            return _headroom_of(data)
+    return None
+
+
 def lookup(level_set: LevelSet, directory: Path | None = None) -> tuple[Headroom | None, str | None]:
     """`for_name` for a set: its name and content hash."""
     return for_name(level_set.name, level_set.content_hash(), directory)
 
 
+def parts_of(level_set: LevelSet) -> dict[str, list[int]]:
+    """The source sets of a merged set (`testsets.merge_sets`: level names "<set>/<name>"):
+    {set name: level positions}; {} when the set is not a merge."""
+    if not level_set.names or not all("/" in n for n in level_set.names):
+        return {}
+    parts: dict[str, list[int]] = {}
+    for i, n in enumerate(level_set.names):
+        parts.setdefault(n.split("/", 1)[0], []).append(i)
+    return parts
+
+
 def for_set(level_set: LevelSet, directory: Path | None = None) -> Headroom | None:
-    """The set's headroom, or None when no complete file matches its content hash."""
-    return lookup(level_set, directory)[0]
+    """The set's headroom, per-level arrays in its level order: the complete file whose levels
+    have the set's content hash (its own name's first, then any); for a merged set
+    (`parts_of`), its parts' files put together. None when a file is missing or stale."""
+    from vsfl.experiments.testsets import content_hash
+
+    found = for_hash(level_set.content_hash(), level_set.name, directory)
+    if found is not None:
+        return dataclasses.replace(found, name=level_set.name, names=list(level_set.names))
+    parts = parts_of(level_set)
+    if not parts:
+        return None
+    random_success = np.zeros(level_set.size)
+    solvable = np.zeros(level_set.size, bool)
+    unsolvable = np.zeros(level_set.size, bool)
+    hashes = {}
+    for part, index in parts.items():
+        one = for_hash(content_hash([level_set.levels[i] for i in index]), part, directory)
+        if one is None:
+            return None
+        random_success[index], solvable[index], unsolvable[index] = one.random_success, one.solvable, one.unsolvable
+        hashes[part] = one.suite_hash
+    return Headroom(name=level_set.name, suite_hash=level_set.content_hash(), names=list(level_set.names),
+                    random_success=random_success, solvable=solvable, data={"parts": hashes},
+                    unsolvable=unsolvable)
+
+
+def subset(found: Headroom, index: Sequence[int], name: str) -> Headroom:
+    """The headroom of some of a set's levels (a source set of a merged one)."""
+    index = list(index)
+    return Headroom(name=name, suite_hash=found.suite_hash, names=[found.names[i] for i in index],
+                    random_success=found.random_success[index], solvable=found.solvable[index], data=found.data,
+                    unsolvable=found.unsolvable[index])
 
 
 def summaries(sets: Sequence[LevelSet], directory: Path | None = None) -> tuple[dict[str, dict | None], list[str]]:
-    """{set name: `Headroom.summary()` or None}, and one note per stale or broken file."""
+    """{set name: `Headroom.summary()` (`for_set`) or None}, and one note per stale or broken
+    file."""
     out, notes = {}, []
     for s in sets:
-        found, why = lookup(s, directory)
+        found = for_set(s, directory)
         out[s.name] = None if found is None else found.summary()
-        if why:
+        why = lookup(s, directory)[1]
+        if found is None and why:
             notes.append(why)
     return out, notes
 
@@ -233,8 +313,10 @@ def level_headroom(level: Level, name: str, successes: int, rollouts: int, first
             short = shorten_plan(level, replay)
             if short is not None and simulate_plan_pymunk(level, short).solved:
                 plan, pymunk = short, True
+    exhaustive = not solution.cut and covers_every_policy(level, solution.searched_clicks)
     entry.update({
-        "solvable": YES if evidence else UNKNOWN,
+        "solvable": YES if evidence else (NO if exhaustive else UNKNOWN),
+        "search_exhaustive": exhaustive,
         "evidence": evidence,
         "plan": plan,
         "plan_pymunk": pymunk,
@@ -251,13 +333,15 @@ def summary_of(entries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     the yes levels are backed, how far the search got on the unknown ones."""
     n = len(entries)
     yes = [e for e in entries if e["solvable"] == YES]
-    unknown = [e for e in entries if e["solvable"] != YES]
+    no = [e for e in entries if e["solvable"] == NO]
+    unknown = [e for e in entries if e["solvable"] == UNKNOWN]
     rates = np.array([e["random_success"] for e in entries], float)
     return {
         "levels": n,
         "random_mean_success": float(rates.mean()) if n else None,
         "random_share_zero": float(np.mean(rates == 0)) if n else None,
         "solvable_yes_share": len(yes) / n if n else None,
+        "solvable_no_share": len(no) / n if n else None,
         "solvable_unknown_share": len(unknown) / n if n else None,
         "yes_by_search": sum(SEARCH in e["evidence"] for e in yes),
         "yes_by_search_jax_only": sum(SEARCH_JAX_ONLY in e["evidence"] for e in yes),

@@ -16,6 +16,13 @@
   run (mean over seeds).
 * `summary.md` / `summary.json`: the final success per set and run (mean +- s.e. over seeds).
 
+Every panel and table shows each set's headroom (`vsfl.experiments.headroom`): the random
+policy's success rate (dashed line; box plots: dashed line at its mean) and the share of levels
+known solvable (dotted "solvable (>=)" line), and summary.md / summary.json a "random policy"
+and a "solvable (>=)" row. A run records its sets' content hashes (training: run.json
+"eval"/"hashes"; fine-tuning: the levels.json snapshot); a set whose levels match no complete
+headroom file, or whose runs disagree, shows "n/a" and no line.
+
 Metrics that are NaN or missing (null in the JSONL) are skipped.
 """
 
@@ -26,12 +33,17 @@ import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from vsfl.errors import UserError
+from vsfl.experiments import headroom as H
 from vsfl.experiments.evaluate import EVAL_FILE
 from vsfl.experiments.loop import RUN_FILE
+
+RANDOM_LABEL = "random policy"
+SOLVABLE_LABEL = "solvable (>=)"
 
 
 @dataclasses.dataclass
@@ -42,6 +54,8 @@ class RunData:
     info: dict
     label: str
     evals: list[dict]
+    snapshot: Any = dataclasses.field(default=None, repr=False)
+    """A fine-tuning run's levels (levels.json), read on first use; False when unreadable."""
 
     @property
     def kind(self) -> str:
@@ -178,6 +192,59 @@ def final_summary(run: RunData, set_name: str) -> dict:
     return {"mean": float(values.mean()), "se": se, "lanes": len(values), "train_steps": float(steps.mean())}
 
 
+# ------------------------------------------------------------------------------ headroom
+def _finetune_levels(run: RunData):
+    from vsfl.experiments.finetune import LEVELS_FILE
+    from vsfl.experiments.testsets import read_levels
+
+    if run.snapshot is None:
+        try:
+            run.snapshot = read_levels(run.path / LEVELS_FILE)
+        except UserError:
+            run.snapshot = False
+    return run.snapshot or None
+
+
+def run_headroom(run: RunData, set_name: str) -> H.Headroom | None:
+    """The headroom of set `set_name` as `run` evaluated it: found by the content hash the run
+    recorded (a training run's run.json; a fine-tuning run's levels.json, whose "finetune" set
+    is all its levels and whose other sets are its source sets); None when none matches."""
+    if run.kind != "finetune":
+        hashes = (run.info.get("eval") or {}).get("hashes") or {}
+        return H.for_hash(hashes.get(set_name), set_name)
+    levels = _finetune_levels(run)
+    whole = None if levels is None else H.for_set(levels)
+    if whole is None:
+        return None
+    if set_name == "finetune":
+        return whole
+    parts = H.parts_of(levels)
+    if set_name in parts:
+        return H.subset(whole, parts[set_name], set_name)
+    return None
+
+
+def panel_headroom(runs: Sequence[RunData], set_name: str) -> dict | None:
+    """`Headroom.summary()` of a set shared by every run that evaluated it, or None (no file
+    matches, or the runs' levels differ)."""
+    found = [run_headroom(run, set_name) for run in runs if set_name in set_names(run)]
+    if not found or any(f is None for f in found):
+        return None
+    if len({(f.random_mean, f.solvable_share) for f in found}) != 1:
+        return None
+    return found[0].summary()
+
+
+def _reference_lines(ax, reference: dict | None) -> None:
+    """The random-policy (dashed) and solvable (dotted) lines, or a "n/a" note."""
+    if reference is None:
+        ax.text(0.99, 0.99, "random policy / solvable: n/a", transform=ax.transAxes, ha="right", va="top",
+                fontsize=7, color="0.4")
+        return
+    ax.axhline(reference["random_policy"], color="0.35", linestyle="--", linewidth=1.2, label=RANDOM_LABEL)
+    ax.axhline(reference["solvable"], color="0.1", linestyle=":", linewidth=1.4, label=SOLVABLE_LABEL)
+
+
 # ------------------------------------------------------------------------------ figures
 def _pyplot():
     import matplotlib
@@ -198,7 +265,9 @@ def _panels(count: int, width: float = 4.2, height: float = 3.4):
     return plt, fig, list(axes.flat[:count])
 
 
-def _curve_panel(ax, runs: list[RunData], set_name: str, title: str, where=None) -> None:
+def _curve_panel(ax, runs: list[RunData], set_name: str, title: str, where=None,
+                 reference: dict | None = None) -> None:
+    _reference_lines(ax, reference)
     for index, run in enumerate(runs):
         grid, mean, se = mean_and_se(lane_curves(run, set_name, where))
         if not len(grid):
@@ -214,8 +283,15 @@ def _curve_panel(ax, runs: list[RunData], set_name: str, title: str, where=None)
 
 
 def _save(plt, fig, path: Path, legend_ax=None) -> Path:
+    """Save and close; one figure legend from the handles of `legend_ax` (an axis or a list of
+    axes, labels deduplicated)."""
     if legend_ax is not None:
-        handles, labels = legend_ax.get_legend_handles_labels()
+        handles, labels = [], []
+        for ax in legend_ax if isinstance(legend_ax, list) else [legend_ax]:
+            for handle, label in zip(*ax.get_legend_handles_labels()):
+                if label not in labels:
+                    handles.append(handle)
+                    labels.append(label)
         if handles:
             fig.legend(handles, labels, loc="lower center", ncol=min(len(labels), 4), frameon=False,
                        bbox_to_anchor=(0.5, 0.0))
@@ -234,9 +310,9 @@ def plot_zero_shot_curves(runs: list[RunData], path: Path) -> Path:
     names = list(dict.fromkeys(n for run in runs for n in set_names(run)))
     plt, fig, axes = _panels(len(names))
     for ax, name in zip(axes, names):
-        _curve_panel(ax, runs, name, name)
+        _curve_panel(ax, runs, name, name, reference=panel_headroom(runs, name))
     fig.suptitle("zero-shot success (mean ± s.e. over seeds)")
-    return _save(plt, fig, path, axes[0])
+    return _save(plt, fig, path, axes)
 
 
 def plot_zero_shot_box(runs: list[RunData], path: Path) -> Path:
@@ -249,11 +325,12 @@ def plot_zero_shot_box(runs: list[RunData], path: Path) -> Path:
         if kept:
             ax.boxplot([d for _, d in kept], tick_labels=[label for label, _ in kept])
             ax.tick_params(axis="x", rotation=45)
+        _reference_lines(ax, panel_headroom(runs, name))
         ax.set_title(f"{name} (final, per level)")
         ax.set_ylabel("success rate")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3, axis="y")
-    return _save(plt, fig, path)
+    return _save(plt, fig, path, axes)
 
 
 def plot_finetune_multi(runs: list[RunData], path: Path, title: str) -> Path:
@@ -262,9 +339,10 @@ def plot_finetune_multi(runs: list[RunData], path: Path, title: str) -> Path:
     names = ["finetune"] + parts
     plt, fig, axes = _panels(len(names))
     for ax, name in zip(axes, names):
-        _curve_panel(ax, runs, name, "all fine-tuning levels" if name == "finetune" else name)
+        _curve_panel(ax, runs, name, "all fine-tuning levels" if name == "finetune" else name,
+                     reference=panel_headroom(runs, name))
     fig.suptitle(title)
-    return _save(plt, fig, path, axes[0])
+    return _save(plt, fig, path, axes)
 
 
 def plot_finetune_single(runs: list[RunData], path: Path) -> Path:
@@ -272,9 +350,25 @@ def plot_finetune_single(runs: list[RunData], path: Path) -> Path:
     levels = list(dict.fromkeys(line["level"] for run in runs for line in run.evals if "level" in line))
     plt, fig, axes = _panels(len(levels), width=3.6, height=3.0)
     for ax, level in zip(axes, levels):
-        _curve_panel(ax, runs, "finetune", level, where=lambda line, level=level: line.get("level") == level)
+        _curve_panel(ax, runs, "finetune", level, where=lambda line, level=level: line.get("level") == level,
+                     reference=_level_headroom(runs, level))
     fig.suptitle("single-task fine-tuning (mean ± s.e. over seeds)")
-    return _save(plt, fig, path, axes[0])
+    return _save(plt, fig, path, axes)
+
+
+def _level_headroom(runs: Sequence[RunData], level: str) -> dict | None:
+    """One level's headroom (random success; solvable 1 or 0) shared by the runs, or None."""
+    values = set()
+    for run in runs:
+        found = run_headroom(run, "finetune")
+        if found is None or level not in found.names:
+            return None
+        i = found.names.index(level)
+        values.add((float(found.random_success[i]), float(found.solvable[i])))
+    if len(values) != 1:
+        return None
+    random_policy, solvable = values.pop()
+    return {"random_policy": random_policy, "solvable": solvable}
 
 
 def summary_rows(runs: list[RunData]) -> tuple[list[str], list[dict]]:
@@ -287,9 +381,17 @@ def summary_rows(runs: list[RunData]) -> tuple[list[str], list[dict]]:
     return names, rows
 
 
+def headroom_rows(runs: list[RunData]) -> dict[str, dict | None]:
+    """{set name: `panel_headroom` (random_policy, solvable, unknown, ...) or None}."""
+    names = list(dict.fromkeys(n for run in runs for n in set_names(run)))
+    return {name: panel_headroom(runs, name) for name in names}
+
+
 def summary_markdown(runs: list[RunData]) -> str:
-    """A markdown table of final success per set (rows: runs; mean ± s.e. over seeds, %)."""
+    """A markdown table of final success per set (rows: runs; mean ± s.e. over seeds, %), then
+    a "random policy" and a "solvable (>=)" row (headroom, %; n/a without a matching file)."""
     names, rows = summary_rows(runs)
+    reference = headroom_rows(runs)
     header = "| run | kind | " + " | ".join(names) + " |"
     lines = [header, "|---|---|" + "---:|" * len(names)]
     for row in rows:
@@ -298,6 +400,9 @@ def summary_markdown(runs: list[RunData]) -> str:
             s = row["sets"].get(name)
             cells.append("" if not s or s["mean"] is None else f"{100 * s['mean']:.1f} ± {100 * s['se']:.1f}")
         lines.append(f"| {row['label']} | {row['kind']} | " + " | ".join(cells) + " |")
+    for label, key in ((RANDOM_LABEL, "random_policy"), (SOLVABLE_LABEL, "solvable")):
+        cells = ["n/a" if reference[n] is None else f"{100 * reference[n][key]:.1f}" for n in names]
+        lines.append(f"| {label} | headroom | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -328,6 +433,7 @@ def make_plots(paths: Sequence[str | Path], out_dir: str | Path, labels: Sequenc
         written.append(plot_finetune_single(single, out / "finetune_single.png"))
     (out / "summary.md").write_text(summary_markdown(runs))
     names, rows = summary_rows(runs)
-    (out / "summary.json").write_text(json.dumps({"sets": names, "runs": rows}, indent=1) + "\n")
+    (out / "summary.json").write_text(json.dumps({"sets": names, "runs": rows, "headroom": headroom_rows(runs)},
+                                                 indent=1) + "\n")
     written.extend([out / "summary.md", out / "summary.json"])
     return written

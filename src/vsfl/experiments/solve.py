@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -121,6 +122,44 @@ def search_solution(level: Level, max_clicks: int = 2, batch_size: int = 1024,
     if unconfirmed is not None:
         return Solution(*unconfirmed, tried, searched)
     return Solution(None, None, None, tried, searched)
+
+
+COVER_MARGIN_PX = 0.5
+"""`covers_every_policy` counts a centre within this distance of another block's rectangle as
+inside it (float32 on the simulator, float64 here)."""
+
+
+def covers_every_policy(level: Level, searched_clicks: int) -> bool:
+    """Whether the candidate plans with at most `searched_clicks` clicks cover everything a
+    policy can play on `level`, so that "no candidate solves" means "no action sequence solves".
+
+    A policy's action k clicks the centre of the k-th eliminable block at a decision (one action
+    per decision, on the 0.4 s grid, `vsfl.game.rules.action_points`). When no eliminable
+    block's rectangle contains another eliminable block's centre, that click removes block k
+    itself or, once k is gone, nothing; so any action sequence has the effect of the plan that
+    clicks each block at its first decision, with distinct blocks at strictly increasing times:
+    a candidate plan with at most as many clicks as there are eliminable blocks. True when that
+    holds (centres tested with a `COVER_MARGIN_PX` margin) and `searched_clicks` reaches the
+    number of eliminable blocks."""
+    eliminable = level.eliminable_blocks
+    if searched_clicks < len(eliminable):
+        return False
+    for k in eliminable:
+        cx, cy = level.block_centre(k)
+        for j in eliminable:
+            if j == k:
+                continue
+            (x1, y1), (x2, y2) = level.blocks[j]
+            mx, my = level.block_centre(j)
+            length = math.hypot(x1 - x2, y1 - y2)
+            if length == 0:
+                continue
+            ux, uy = (x1 - x2) / length, (y1 - y2) / length
+            along = abs((cx - mx) * ux + (cy - my) * uy)
+            across = abs((cx - mx) * uy - (cy - my) * ux)
+            if along < length / 2 + COVER_MARGIN_PX and across < C.BLOCK_RADIUS + COVER_MARGIN_PX:
+                return False
+    return True
 
 
 def count_candidates(level: Level, max_clicks: int) -> int:

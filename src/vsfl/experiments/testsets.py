@@ -48,9 +48,14 @@ class LevelSet:
 
     def content_hash(self) -> str:
         """sha256 (16 hex digits) of the levels' `stable_hash`es in order: which levels, not how
-        the file was written."""
-        digest = hashlib.sha256("\n".join(level.stable_hash() for level in self.levels).encode())
-        return digest.hexdigest()[:16]
+        the file was written (`content_hash`)."""
+        return content_hash(self.levels)
+
+
+def content_hash(levels: list[Level]) -> str:
+    """sha256 (16 hex digits) of the levels' `stable_hash`es in order."""
+    digest = hashlib.sha256("\n".join(level.stable_hash() for level in levels).encode())
+    return digest.hexdigest()[:16]
 
 
 def default_pool_path() -> Path:

@@ -35,6 +35,7 @@ from vsfl.curriculum.registry import METHODS, POOL_METHODS, make_curriculum
 from vsfl.curriculum.types import Callbacks
 from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
+from vsfl.experiments import headroom
 from vsfl.experiments.loop import RUN_FILE, Program, progress_of, run_loop
 from vsfl.experiments.presets import budget_config, get_preset
 from vsfl.experiments.tensorboard import following
@@ -170,13 +171,15 @@ def make_program(spec: TrainSpec, pool: LevelSet | None) -> Program:
 class EvalHook:
     """`on_chunk` hook: evaluate every lane on the test sets before training, every `every`
     iterations (at the first chunk boundary at or after each multiple) and when the run ends;
-    append the lines to run_dir/eval.jsonl and print a one-line summary."""
+    append the lines to run_dir/eval.jsonl and print a one-line summary (each set's success
+    next to its random-policy success and solvable share, `vsfl.experiments.headroom`)."""
 
     def __init__(self, run_dir: Path, networks, env_params, sets: list[LevelSet], lanes: list[dict], episodes: int,
                  every: int, greedy: bool = False, console=None, seed: int = 0):
         self.path = Path(run_dir) / ev.EVAL_FILE
         self.evaluator = ev.Evaluator(networks, env_params, sets, episodes=episodes, greedy=greedy)
         self.lanes, self.every, self.console, self.seed = lanes, every, console, seed
+        self.headroom, self.headroom_notes = headroom.summaries(sets)
         self.last = 0
         """The iteration of the last evaluation (a resumed run sets it to its checkpoint's)."""
 
@@ -197,7 +200,8 @@ class EvalHook:
             f.writelines(json.dumps(line) + "\n" for line in lines)
         if self.console is not None:
             summary = ev.summarise(success)
-            parts = [f"{name} {100 * s['mean']:.1f}%" for name, s in summary.items()]
+            parts = [f"{name} {100 * s['mean']:.1f}% ({headroom.describe(self.headroom.get(name))})"
+                     for name, s in summary.items()]
             steps = sum(progress["train_steps"]) // max(len(self.lanes), 1)
             self.console.print(f"eval @ iteration {iteration} ({steps:,} train steps/seed): " + ", ".join(parts))
 
@@ -211,13 +215,14 @@ def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume
     sets, notes = evaluation_sets(spec.eval_suites, spec.eval_levels)
     info = spec.to_json()
     info["eval"]["sets"] = {s.name: s.size for s in sets}
+    info["eval"]["hashes"] = {s.name: s.content_hash() for s in sets}
     info["eval"]["notes"] = notes
-    if console is not None:
-        for note in notes + (pool.notes if pool is not None else []):
-            console.print(f"note: {note}")
     program = make_program(spec, pool)
     hook = EvalHook(run_dir, make_networks(spec.ppo), spec.ppo.env_params(), sets, program.lanes,
                     spec.eval_episodes, spec.eval_every, spec.eval_greedy, console)
+    if console is not None:
+        for note in notes + (pool.notes if pool is not None else []) + hook.headroom_notes:
+            console.print(f"note: {note}")
     on_chunk, tb_log = following(hook, run_dir, tensorboard)  # fails fast without tensorboardX
     if resume:
         hook.last = checkpoint.latest_iteration(run_dir) or 0
