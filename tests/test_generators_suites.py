@@ -14,7 +14,8 @@ from vsfl.generators import suites as S
 from vsfl.generators.handmade import DESIGNS, design_levels
 from vsfl.generators.plan_search import play_plan, play_plans_jax
 
-PRESENT = {"procedural-shift": 100, "procedural-rotate": 100, "handmade": 15, "vlm-shift": 46, "vlm-rotate": 47}
+PRESENT = {"procedural-shift": 100, "procedural-rotate": 100, "handmade": 15, "vlm-shift": 46, "vlm-rotate": 47,
+           "dr-fresh": 200}
 
 
 def test_list_suites_names_and_counts():
@@ -94,7 +95,7 @@ def test_missing_unknown_and_broken_suites_are_one_line_user_errors(monkeypatch,
     _isolated(monkeypatch, tmp_path)
     with pytest.raises(UserError, match="suite vlm-shift is not present .* made by the VLM pipeline"):
         S.load_suite("vlm-shift")
-    with pytest.raises(UserError, match="unknown suite 'nope'; known: handmade"):
+    with pytest.raises(UserError, match="unknown suite 'nope'; known: dr-fresh, handmade"):
         S.load_suite("nope")
     (tmp_path / "handmade.json").write_text("{not json")
     with pytest.raises(UserError, match="suite handmade .*not JSON"):
@@ -120,12 +121,20 @@ def test_write_suite_round_trip_and_listing(monkeypatch, tmp_path):
     assert S.read_suite("vlm-shift")["levels"][0]["prompt"] == "shift"
     assert S.load_suite(str(tmp_path / "vlm-shift.json")) == levels
     S.write_suite("extra", "other suite", {}, [{"name": "a", "level": levels[0][1]}])
+    (tmp_path / "extra.headroom.json").write_text("{}")  # a sidecar file beside a suite is not a suite
     infos = {i.name: i for i in S.list_suites()}
+    assert "extra.headroom" not in infos
     assert infos["vlm-shift"].present and infos["vlm-shift"].count == 3
     assert infos["extra"].count == 1 and not infos["handmade"].present
     assert not list(tmp_path.glob(".*.tmp"))  # the temporary file was renamed
     with pytest.raises(ValueError, match="duplicate level name"):
         S.write_suite("dup", "", {}, [{"name": "a", "level": levels[0][1]}, {"name": "a", "level": levels[1][1]}])
+
+
+def test_regenerate_command_writes_dr_fresh_as_shipped(tmp_path):
+    assert S.main(["--regenerate", "dr-fresh", "--out-dir", str(tmp_path)]) == 0
+    assert (tmp_path / "dr-fresh.json").read_text() == S.suite_path("dr-fresh").read_text().replace(
+        S.read_suite("dr-fresh")["made_by"]["jax_version"], __import__("jax").__version__)
 
 
 def test_regenerate_command_writes_loadable_procedural_suites(tmp_path):

@@ -27,19 +27,18 @@ def summary_table(rows: list[tuple[str, dict | None, str]]):
         return "n/a" if v is None else f"{100 * v:.1f}%"
 
     table = Table(title="headroom per suite: the random policy (floor) and the share known solvable (ceiling >=)")
-    for column in ("suite", "levels", "random mean", "random 0%", "solvable yes", "unknown", "yes by search",
+    for column in ("suite", "levels", "random mean", "random 0%", "solvable yes", "no", "unknown",
                    "yes by random only", "unknown searched to", "status"):
         table.add_column(column, justify="left" if column in ("suite", "status") else "right")
     for name, s, status in rows:
         if s is None:
-            table.add_row(name, "-", "n/a", "n/a", "n/a", "n/a", "-", "-", "-", status)
+            table.add_row(name, "-", "n/a", "n/a", "n/a", "n/a", "n/a", "-", "-", status)
             continue
         clicks = s.get("unknown_searched_clicks") or []
         reach = "-" if not clicks else ", ".join(f"{c} clicks" for c in clicks)
         table.add_row(name, str(s["levels"]), pct(s["random_mean_success"]), pct(s["random_share_zero"]),
-                      pct(s["solvable_yes_share"]), pct(s["solvable_unknown_share"]),
-                      str(s["yes_by_search"] + s["yes_by_search_jax_only"]), str(s["yes_by_random_policy_only"]),
-                      reach, status)
+                      pct(s["solvable_yes_share"]), pct(s.get("solvable_no_share")), pct(s["solvable_unknown_share"]),
+                      str(s["yes_by_random_policy_only"]), reach, status)
     return table
 
 
