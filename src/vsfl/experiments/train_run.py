@@ -5,7 +5,8 @@ A run folder holds
 
 * `run.json`: what the run is: kind "train", method, preset, seeds, the resolved PPO and
   curriculum configs, the training pool (path, content hash, size, levels left out), the
-  evaluation settings and test sets, the vsfl version;
+  evaluation settings and test sets (sizes and content hashes, by which the figures find each
+  set's headroom, `vsfl.experiments.headroom`), the vsfl version;
 * `pool.json` (V- methods): a snapshot of the pool levels used (the pool file may grow; a
   resume reads the snapshot);
 * `metrics.jsonl`: one line per iteration and seed (`losses/`, `charts/`, `curriculum/`;
