@@ -83,12 +83,15 @@ def test_the_random_rate_is_the_grounding_metric(computed):
 def test_a_rerun_resumes_from_the_file(computed, monkeypatch):
     tiny, folder, data = computed
     monkeypatch.setattr(H, "level_headroom", lambda *a, **k: pytest.fail("a finished level was searched again"))
+    import vsfl.grounding.sample_complexity as SC
+
+    monkeypatch.setattr(SC, "random_policy_success", lambda *a, **k: pytest.fail("the rollouts were played again"))
     again = H.compute(tiny, rollouts=ROLLOUTS, seed=0, max_clicks=1, time_budget_s=60, directory=folder)
     assert again["levels"] == data["levels"]
 
 
 def test_a_stale_or_incomplete_file_is_refused(computed, tmp_path):
-    tiny, folder, data = computed
+    tiny, folder, _ = computed
     changed = level_set("tiny", [("falls", FALLS), ("one-click", ONE_CLICK), ("stuck-one", STUCK_ONE),
                                  ("stuck-three", STUCK_THREE.replace(balls=((301.0, 480.0, 10.0),)))])
     found, why = H.lookup(changed, folder)
@@ -134,7 +137,7 @@ def test_stop_at_first_and_the_time_budget():
 
 def test_the_plan_simulator_plays_the_training_env():
     """"no" is read off the plan simulator: its outcome for a plan is the training env's for
-    the same clicks as actions (a slice of procedural-shift-000's candidates)."""
+    the same clicks as actions (a slice of procedural-shift-001's candidates)."""
     from vsfl.game import env as E
     from vsfl.game.level_arrays import from_level
     from vsfl.game.plans import simulate_plans_jax

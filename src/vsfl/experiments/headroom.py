@@ -402,6 +402,11 @@ def compute(level_set: LevelSet, *, rollouts: int = DEFAULT_ROLLOUTS, seed: int 
     if resumable:
         log(f"{level_set.name}: resuming {path.name} ({len(done)} of {level_set.size} levels done)")
 
+    if random_part is None and resumable and all(
+            done.get(n, {}).get("hash") == lv.stable_hash() for n, lv in zip(level_set.names, level_set.levels)):
+        # a complete file: every level is kept, so its successes are all the random part needed
+        random_part = {"successes": [done[n]["random_successes"] for n in level_set.names],
+                       "first_success": [-1] * level_set.size}
     if random_part is None:
         sc = random_policy_success(level_set.levels, rollouts=rollouts, seed=seed,
                                    progress=progress(f"{level_set.name}: random-policy rollouts",

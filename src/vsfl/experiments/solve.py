@@ -99,7 +99,8 @@ def search_solution(level: Level, max_clicks: int = 2, batch_size: int = 1024,
                     _, plan, result = best
                     return Solution(plan, result, simulate_plan_pymunk(level, plan), tried, searched, cut=True)
                 return Solution(None, None, None, tried, searched, cut=True)
-            for plan, result in zip(batch, simulate_plans_jax(level, batch, pad_to=batch_size if len(batch) == batch_size else None)):
+            pad = batch_size if len(batch) == batch_size else None
+            for plan, result in zip(batch, simulate_plans_jax(level, batch, pad_to=pad)):
                 if not result.solved:
                     continue
                 if stop_at_first and confirmations < max_confirmations:
