@@ -49,9 +49,14 @@ class LevelSet:
 
     def content_hash(self) -> str:
         """sha256 (16 hex digits) of the levels' `stable_hash`es in order: which levels, not how
-        the file was written."""
-        digest = hashlib.sha256("\n".join(level.stable_hash() for level in self.levels).encode())
-        return digest.hexdigest()[:16]
+        the file was written (`content_hash`)."""
+        return content_hash(self.levels)
+
+
+def content_hash(levels: list[Level]) -> str:
+    """sha256 (16 hex digits) of the levels' `stable_hash`es in order."""
+    digest = hashlib.sha256("\n".join(level.stable_hash() for level in levels).encode())
+    return digest.hexdigest()[:16]
 
 
 def default_pool_path() -> Path:
@@ -115,7 +120,7 @@ def load_level_set(spec: str) -> LevelSet:
         pool = load_levels(str(path))
         stem = path.name.removesuffix(".jsonl").removesuffix(".json")
         return level_set(stem, [(f"{stem}-{i:04d}", level) for i, level in enumerate(pool.levels)])
-    if spec in KNOWN_SUITES or (suites_dir() / f"{spec}.json").is_file():
+    if spec in KNOWN_SUITES or (not spec.endswith(".headroom") and (suites_dir() / f"{spec}.json").is_file()):
         return level_set(spec, load_suite(spec))
     if spec == DEFAULT_POOL:
         return load_level_set(str(default_pool_path()))
