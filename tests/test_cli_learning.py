@@ -280,8 +280,18 @@ def test_demo_solves_trains_v_sfl_on_the_default_pool_evaluates_and_plots(env, t
     assert info["method"] == "v-sfl" and info["pool"]["path"].endswith("default.jsonl")
     assert {"procedural-shift", "procedural-rotate", "handmade"} <= set(report["summary"])
     assert all(0.0 <= v <= 1.0 for v in report["summary"].values())
-    for name in ("zero_shot_curves.png", "zero_shot_box.png", "summary.md"):
+    for name in ("zero_shot_curves.png", "zero_shot_box.png", "summary.md", "template_learning.png"):
         assert (tmp_path / "plots" / name).stat().st_size > 0
+    template = report["template"]
+    assert template["run"] == str(tmp_path / "ppo-template") and template["finished"]
+    assert template["steps"] == 1024 and 0.0 <= template["success"] <= 1.0 and 0.0 <= template["random_policy"] <= 1.0
+    # The closing sentence states the template's figures, each suite's success against the random
+    # policy's (from the headroom files) and the paper-scale command.
+    verdict = report["verdict"]
+    assert f"{template['success']:.0%} after 1,024 steps" in verdict
+    assert f"procedural-shift {report['summary']['procedural-shift']:.0%} vs 44%" in verdict
+    assert verdict.endswith("(docs/experiments.md)") and "--preset paper" in verdict
+    assert "The paper-scale experiment" in result.stderr
     again = run(env, "demo", "-o", tmp_path, "--preset", "tiny", "--quiet")
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resuming" in again.stderr and json.loads(again.stdout)["summary"] == report["summary"]

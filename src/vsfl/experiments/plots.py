@@ -345,6 +345,14 @@ def plot_finetune_multi(runs: list[RunData], path: Path, title: str) -> Path:
     return _save(plt, fig, path, axes)
 
 
+def plot_learning_curve(run: RunData, set_name: str, path: Path, title: str, reference: dict | None) -> Path:
+    """One set's success over training of one run (mean over its lanes), with the given
+    random-policy and solvable lines ({"random_policy", "solvable"}; None: "n/a")."""
+    plt, fig, axes = _panels(1, width=5.2, height=3.8)
+    _curve_panel(axes[0], [run], set_name, title, reference=reference)
+    return _save(plt, fig, path, axes)
+
+
 def plot_finetune_single(runs: list[RunData], path: Path) -> Path:
     """Figure 5.6 (see the module docstring)."""
     levels = list(dict.fromkeys(line["level"] for run in runs for line in run.evals if "level" in line))
