@@ -289,7 +289,10 @@ def test_demo_solves_trains_v_sfl_on_the_default_pool_evaluates_and_plots(env, t
     # policy's (from the headroom files) and the paper-scale command.
     verdict = report["verdict"]
     assert f"{template['success']:.0%} after 1,024 steps" in verdict
-    assert f"procedural-shift {report['summary']['procedural-shift']:.0%} vs 44%" in verdict
+    random = json.loads((tmp_path / "plots" / "summary.json").read_text())["headroom"]["procedural-shift"]
+    gap = (report["summary"]["procedural-shift"] - random["random_policy"]) * 100
+    assert "procedural-shift" in verdict
+    assert (abs(gap) > 5) == (f"{abs(gap):.0f} points {'above' if gap > 0 else 'below'} it on procedural-shift" in verdict)
     assert verdict.endswith("(docs/experiments.md)") and "--preset paper" in verdict
     assert "The paper-scale experiment" in result.stderr
     again = run(env, "demo", "-o", tmp_path, "--preset", "tiny", "--quiet")

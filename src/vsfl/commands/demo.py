@@ -25,6 +25,7 @@ object: {"solve": the plan report, "template": {"run", "finished", "steps", "suc
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Annotated
@@ -48,6 +49,9 @@ LEARNED = 0.2
 """Template success at least this far above the random policy's counts as learned."""
 NEAR_RANDOM = 0.05
 """A zero-shot success within this of the random policy's counts as "at the random line"."""
+SEPARATES = 0.10
+"""Below this gain over the random policy on every suite, the budget cannot compare curricula
+(issue's learning criterion: DR at least 10 points above the random policy)."""
 
 
 def _final_success(plots_dir: Path) -> dict[str, float | None]:
@@ -87,6 +91,8 @@ def _learn_template(out: Path, preset: str, steps: int, solvable: bool, quiet: b
         spec, levels = ft.resolve_spec(ft.SCRATCH, str(level_dir), steps if sizes == "paper" else None, preset=sizes,
                                        eval_every=TEMPLATE_EVAL_EVERY if sizes == "paper" else None,
                                        eval_episodes=TEMPLATE_EVAL_EPISODES if sizes == "paper" else None)
+        if sizes == "paper":  # evaluations fall on chunk ends: chunks of TEMPLATE_EVAL_EVERY iterations
+            spec = dataclasses.replace(spec, ppo=spec.ppo.replace(iterations_per_chunk=TEMPLATE_EVAL_EVERY))
     console.print(f"{'resuming' if resume else 'learning'} the template: PPO from scratch ({sizes} sizes), "
                   f"{spec.ppo.total_timesteps:,} steps -> {run_dir}")
     _, finished = ft.finetune(spec, levels, run_dir, resume=resume, progress=not quiet, console=console)
@@ -94,8 +100,9 @@ def _learn_template(out: Path, preset: str, steps: int, solvable: bool, quiet: b
     random = float(random_policy_success([template()], rollouts=rollouts, seed=0).successes[0]) / rollouts
     run = read_run(run_dir)
     (out / "plots").mkdir(parents=True, exist_ok=True)
-    curve = plot_learning_curve(run, "finetune", out / "plots" / "template_learning.png",
-                                f"PPO on the thesis template ({spec.ppo.num_envs} envs x {spec.ppo.num_steps} steps, "
+    curve = plot_learning_curve(dataclasses.replace(run, label="PPO from scratch"), "finetune",
+                                out / "plots" / "template_learning.png",
+                                f"PPO on the thesis template ({spec.ppo.num_envs} x {spec.ppo.num_steps}, "
                                 f"{spec.ppo.update_epochs} epochs)",
                                 {"random_policy": random, "solvable": 1.0 if solvable else 0.0})
     last = run.evals[-1]
@@ -116,20 +123,29 @@ def verdict(template: dict | None, summary: dict[str, float | None], headroom: d
         learned = template["success"] - template["random_policy"] >= LEARNED
         parts.append(f"PPO learns the one level it trains on ({figures})" if learned
                      else f"PPO has not yet learned the one level it trains on ({figures})")
-    near, above = [], []
+    near, above, largest = [], [], 0.0
     for name, value in summary.items():
         reference = (headroom.get(name) or {}).get("random_policy")
         if value is None or reference is None:
             continue
-        (near if abs(value - reference) <= NEAR_RANDOM else above).append(
-            f"{name} {value:.0%} vs {reference:.0%}")
+        largest = max(largest, value - reference)
+        if abs(value - reference) <= NEAR_RANDOM:
+            near.append(name)
+        else:
+            gap = (value - reference) * 100
+            above.append(f"{abs(gap):.0f} points {'above' if gap > 0 else 'below'} it on {name}")
     budget = f"{steps:,} steps ({steps / 30e6:.1%} of the thesis' 30 M per seed)"
-    if near and not above:
-        parts.append(f"V-SFL's zero-shot success after {budget} stays at the random policy's "
-                     f"({'; '.join(near)}), so this budget cannot compare curricula")
-    elif above:
-        parts.append(f"after {budget} V-SFL's zero-shot success differs from the random policy's on "
-                     f"{'; '.join(above)}" + (f" and not on {'; '.join(near)}" if near else ""))
+    if near or above:
+        clause = f"after {budget} V-SFL's zero-shot success is"
+        if near:
+            clause += f" within {NEAR_RANDOM * 100:.0f} points of the random policy's on {', '.join(near)}"
+        elif above:
+            clause += " compared with the random policy's"
+        if above:
+            clause += (" and" if near else "") + f" {', '.join(above)}"
+        if largest < SEPARATES:
+            clause += ", too close to the random line for this budget to compare curricula"
+        parts.append(clause)
     sentence = "; ".join(parts) if parts else "nothing was trained"
     return f"{sentence[0].upper()}{sentence[1:]}. The paper-scale experiment: {PAPER_COMMAND}"
 
