@@ -4,7 +4,8 @@ Forms other tools rely on:
 
     vsfl validate LEVEL.json ...     "<file>: ok" per valid file, else one line per problem,
                                      "<file>: <field>: <what is wrong>"; exit 0 when all are
-                                     valid, 1 otherwise (never a traceback)
+                                     valid, 1 otherwise (never a traceback). A valid file's
+                                     warnings come first, "<file>: warning: <field>: <what>"
     vsfl render LEVEL.json -o OUT.png  the level drawn as I-PHYRE draws it; bad input is one
                                      line on stderr and exit 2
 """
@@ -48,13 +49,30 @@ def level_problems(path: Path) -> list[str]:
     return [f"{path}: {problem.field}: {problem.message}" for problem in problems]
 
 
+def warning_lines(level: Level, source: str | Path) -> list[str]:
+    """`level.warnings()` as ``"<source>: warning: <field>: <what>"`` lines."""
+    return [f"{source}: warning: {w.field}: {w.message}" for w in level.warnings()]
+
+
+def load_checked(path: Path) -> Level:
+    """Read and validate the level file of a command that simulates it (`simulate`, `solve`):
+    an invalid level raises `InvalidLevel` (one line, as `validate` words it); its warnings
+    (`Level.warnings`) are printed on stderr as ``"vsfl: warning: <file>: <field>: <what>"``."""
+    level = Level.load(path).check(str(path))
+    for w in level.warnings():
+        typer.echo(f"vsfl: warning: {path}: {w.field}: {w.message}", err=True)
+    return level
+
+
 def validate(
     files: Annotated[list[Path], typer.Argument(metavar="LEVEL.json", help="Level files to check.")],
 ) -> None:
     """Check level files; exit 1 if any is invalid.
 
     Prints "<file>: ok" for each valid file, else one line per problem:
-    "<file>: <field>: <what is wrong>".
+    "<file>: <field>: <what is wrong>". A valid file's warnings (a ball that starts overlapping
+    a block: the jax and pymunk backends may then disagree) come before its "ok", as
+    "<file>: warning: <field>: <what>".
     """
     failed = False
     for path in files:
@@ -64,6 +82,8 @@ def validate(
             for line in lines:
                 typer.echo(line)
         else:
+            for line in warning_lines(Level.load(path), path):
+                typer.echo(line)
             typer.echo(f"{path}: ok")
     if failed:
         raise typer.Exit(VALIDATE_FAILED)

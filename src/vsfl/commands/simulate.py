@@ -25,19 +25,26 @@ def simulate(
     """Simulate click plans and print JSON: solved, solve time and the ball centre at 1, 2, 3, 5 s.
 
     A click at time_s is applied on physics frame round(time_s * 60), before that frame is
-    stepped; block_index indexes the level's `block` list.
+    stepped; block_index indexes the level's `block` list. A plan may have any number of clicks.
+    A level whose ball starts overlapping a block is simulated with a warning on stderr (the
+    backends may then disagree).
     """
+    from vsfl.commands.levels import load_checked
     from vsfl.game import jsonfile
-    from vsfl.game.level import Level
-    from vsfl.game.plans import simulate_plan_pymunk, simulate_plans_jax
+    from vsfl.game.plans import parse_plan, simulate_plan_pymunk, simulate_plans_jax
 
     if (plan is None) == (plans is None):
         raise UserError("give exactly one of --plan and --plans")
-    level = Level.load(level_path).check(str(level_path))
+    level = load_checked(level_path)
     if plans is not None:
         plan_list = jsonfile.read_json(plans)
         if not isinstance(plan_list, list):
             raise UserError(f"{plans}: expected a JSON list of plans")
+        for k, each in enumerate(plan_list):
+            try:
+                parse_plan(level, each)
+            except UserError as exc:
+                raise UserError(f"{plans}: plan {k}: {exc}") from None
     else:
         plan_list = [jsonfile.parse(plan, "--plan")]
     if backend is Backend.jax:

@@ -50,18 +50,22 @@ def solve(
     max_clicks: int = typer.Option(2, min=0, max=6, help="Most clicks in a plan."),
 ) -> None:
     """Search click plans on the 0.4 s decision grid with the batched simulator; print the best
-    solving plan (fewest clicks, then earliest solve) as JSON and write a GIF of it."""
+    solving plan (fewest clicks, then earliest solve) that pymunk confirms as JSON and write a
+    GIF of it. Exit 1 when no plan is found."""
+    from vsfl.commands.levels import load_checked
     from vsfl.errors import UserError
-    from vsfl.game.level import Level
     from vsfl.game.level_arrays import UnsupportedLevel, from_level
 
-    level = Level.load(level_path).check(str(level_path))
+    level = load_checked(level_path)
     try:
         from_level(level)
     except UnsupportedLevel as exc:
         raise UserError(f"{level_path}: {exc}") from None
     report = _solve_and_report(level, level_path.stem, out, max_clicks)
     print(json.dumps(report))
+    if report["rejected_by_pymunk"]:
+        typer.echo(f"vsfl: warning: {level_path}: {report['rejected_by_pymunk']} plan(s) that solve the level on the "
+                   "jax backend do not solve it on pymunk; they are not reported", err=True)
     if report["plan"] is None:
         raise typer.Exit(1)
 

@@ -4,12 +4,16 @@ Candidates are plans a policy could play: clicks on the decision grid (every
 ``frame_skip * action_repeat / fps`` = 0.4 s), distinct eliminable blocks, strictly increasing
 times, with 0, 1, ... `max_clicks` clicks. All candidates of a click count are simulated as
 batches on the JAX backend; the answer is a solving plan with the fewest clicks, then the
-earliest solve time. It is confirmed on the pymunk reference.
+earliest solve time, that the pymunk reference confirms: the best `CONFIRM` solving plans of a
+click count are played on pymunk in order of their solve time, and the first that pymunk also
+solves is the answer. Plans pymunk rejects are counted (`Solution.rejected_by_pymunk`); on a
+level whose ball starts clear of the blocks the two backends agree and there are none.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import heapq
 import itertools
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -21,6 +25,8 @@ from vsfl.game.plans import PlanResult, simulate_plan_pymunk, simulate_plans_jax
 from vsfl.physics.pymunk_backend import PymunkGame
 
 DECISION_S = C.FRAME_SKIP * C.ACTION_REPEAT / C.PHYSICS_FPS
+CONFIRM = 16
+"""Solving plans of one click count played on pymunk, at most, before trying more clicks."""
 
 
 @dataclasses.dataclass
@@ -29,6 +35,7 @@ class Solution:
     result: PlanResult | None
     reference: PlanResult | None
     candidates_tried: int
+    rejected_by_pymunk: int = 0
 
     def to_json(self) -> dict:
         return {
@@ -36,6 +43,7 @@ class Solution:
             "jax": None if self.result is None else self.result.to_json(),
             "pymunk": None if self.reference is None else self.reference.to_json(),
             "candidates_tried": self.candidates_tried,
+            "rejected_by_pymunk": self.rejected_by_pymunk,
         }
 
 
@@ -51,19 +59,24 @@ def search_solution(level: Level, max_clicks: int = 2, batch_size: int = 1024,
                     progress: Callable[[int], None] | None = None) -> Solution:
     """The best solving plan with at most `max_clicks` clicks (see the module docstring)."""
     level.check()
-    tried = 0
+    tried = rejected = 0
     for clicks in range(max_clicks + 1):
-        best: tuple[float, list, PlanResult] | None = None
+        # the CONFIRM earliest solving plans, a heap whose root is the latest of them (keys negated)
+        best: list[tuple[float, int, list, PlanResult]] = []
         batch: list = []
 
         def flush(batch: list) -> None:
-            nonlocal best, tried
+            nonlocal tried
             if not batch:
                 return
             for plan, result in zip(batch, simulate_plans_jax(level, batch, pad_to=batch_size)):
-                if result.solved and (best is None or result.time_s < best[0]):
-                    best = (result.time_s, plan, result)
-            tried += len(batch)
+                if result.solved:
+                    entry = (-result.time_s, -tried, plan, result)
+                    if len(best) < CONFIRM:
+                        heapq.heappush(best, entry)
+                    elif entry > best[0]:
+                        heapq.heapreplace(best, entry)
+                tried += 1
             if progress:
                 progress(len(batch))
             batch.clear()
@@ -73,10 +86,12 @@ def search_solution(level: Level, max_clicks: int = 2, batch_size: int = 1024,
             if len(batch) == batch_size:
                 flush(batch)
         flush(batch)
-        if best is not None:
-            _, plan, result = best
-            return Solution(plan, result, simulate_plan_pymunk(level, plan), tried)
-    return Solution(None, None, None, tried)
+        for _, _, plan, result in sorted(best, reverse=True):
+            reference = simulate_plan_pymunk(level, plan)
+            if reference.solved:
+                return Solution(plan, result, reference, tried, rejected)
+            rejected += 1
+    return Solution(None, None, None, tried, rejected)
 
 
 def count_candidates(level: Level, max_clicks: int) -> int:

@@ -14,7 +14,9 @@ A level is exactly I-PHYRE's config dict::
 normalises it (blocks static, balls dynamic and not eliminable).
 
 Construction never validates; call `validate()` (a list of `LevelProblem`) or
-`check()` (raises `InvalidLevel` naming every problem).
+`check()` (raises `InvalidLevel` naming every problem). `warnings()` lists what is valid but
+not promised to simulate alike on both backends (a ball that starts overlapping a block).
+The valid ranges are the constants below and the table in docs/input.md.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from vsfl.constants import MAX_ELIMINABLE, MAX_OBJECTS, WORLD_SIZE
+from vsfl.constants import BLOCK_RADIUS, COLLISION_SLOP, MAX_ELIMINABLE, MAX_OBJECTS, WORLD_SIZE
 
 Point = tuple[float, float]
 Block = tuple[Point, Point]
@@ -36,6 +38,25 @@ Pair = tuple[int, int]
 
 CANONICAL_DECIMALS = 2
 """Coordinates are rounded to this many decimals (0.01 px) in the canonical form."""
+
+# The valid ranges of a level (docs/input.md, "Valid ranges"). Every reader of levels
+# (`validate`, `Level.check`, `level_arrays.from_level`, both simulators, `solve`, the pool and
+# suite loaders) refuses a level outside them with the same `LevelProblem` line.
+MIN_BALL_RADIUS = 1.0
+"""px. A ball's radius is at least 1 px. The float32 kernel breaks down only for radii whose
+square underflows (about 1e-19 px: at 1e-30 px it agreed with pymunk on 25% of plans); it agrees
+with pymunk on every measured plan from 0.01 px up. I-PHYRE's own balls are 20 to 60 px."""
+MAX_BALL_RADIUS = WORLD_SIZE / 2
+"""px. A ball's radius is at most half the world (300 px), the largest ball the world holds;
+the kernel agrees with pymunk on every measured plan up to it when the ball starts clear."""
+MIN_BLOCK_LENGTH = 1.0
+"""px. A block's end points are at least 1 px apart. Far below that the float32 kernel sees a
+zero-length block, which I-PHYRE's click rule can never remove, while pymunk (float64) still
+can; every shipped level has blocks of 1 px or longer."""
+START_OVERLAP_TOLERANCE = COLLISION_SLOP
+"""px. A ball whose start overlaps a block by more than this (Chipmunk's collision slop: the
+overlap a resting contact keeps) gets a warning (`Level.warnings`), not an error: such starts
+are common in the shipped pools, and both backends push the ball out, but not the same way."""
 
 
 class LevelFormatError(ValueError):
@@ -298,17 +319,19 @@ class Level:
             for e, point in enumerate((a, b)):
                 for c, value in enumerate(point):
                     check_coordinate(value, f"block[{i}][{e}][{c}]")
-            if all(math.isfinite(v) for v in (*a, *b)) and a == b:
-                add(f"block[{i}]", "both end points are the same (zero length)")
+            if all(math.isfinite(v) for v in (*a, *b)):
+                length = math.dist(a, b)
+                if a == b:
+                    add(f"block[{i}]", "both end points are the same (zero length)")
+                elif length < MIN_BLOCK_LENGTH:
+                    add(f"block[{i}]", f"length {length:.3g} px is below the minimum {MIN_BLOCK_LENGTH:g} px")
         for i, (x, y, r) in enumerate(self.balls):
             check_coordinate(x, f"ball[{i}][0]")
             check_coordinate(y, f"ball[{i}][1]")
             if not math.isfinite(r):
                 add(f"ball[{i}][2]", f"radius {r} is not a finite number")
-            elif r <= 0:
-                add(f"ball[{i}][2]", f"radius must be > 0, got {r:g}")
-            elif r > WORLD_SIZE / 2:
-                add(f"ball[{i}][2]", f"radius {r:g} is larger than half the world")
+            elif not MIN_BALL_RADIUS <= r <= MAX_BALL_RADIUS:
+                add(f"ball[{i}][2]", f"radius {r:g} is outside [{MIN_BALL_RADIUS:g}, {MAX_BALL_RADIUS:g}] px")
         for name, flags in (("eli", self.eli), ("dynamic", self.dynamic)):
             if len(flags) != n_objects:
                 add(name, f"has {len(flags)} entries; expected {n_objects} (one per block, then per ball)")
@@ -340,6 +363,29 @@ class Level:
 
     def is_valid(self) -> bool:
         return not self.validate()
+
+    def warnings(self) -> list[LevelProblem]:
+        """What is allowed but not promised to simulate the same on both backends: a ball that
+        starts overlapping a block by more than `START_OVERLAP_TOLERANCE` (one line per ball,
+        naming the deepest overlap). Empty for a level whose balls all start clear."""
+        out: list[LevelProblem] = []
+        for i, ball in enumerate(self.balls):
+            if not all(math.isfinite(v) for v in ball):
+                continue
+            overlaps = []
+            for j, (a, b) in enumerate(self.blocks):
+                if not all(math.isfinite(v) for v in (*a, *b)):
+                    continue
+                depth = ball[2] + BLOCK_RADIUS - _segment_distance(ball[:2], a, b)
+                if depth > START_OVERLAP_TOLERANCE:
+                    overlaps.append((depth, j))
+            if overlaps:
+                depth, j = max(overlaps)
+                more = f" (and {len(overlaps) - 1} other block{'s' if len(overlaps) > 2 else ''})" if len(overlaps) > 1 else ""
+                out.append(LevelProblem(
+                    f"ball[{i}]", f"starts overlapping block {j} by {depth:.2f} px{more}; "
+                                  "the jax and pymunk backends may disagree on this level"))
+        return out
 
     def check(self, source: str | None = None) -> Level:
         """Return self if valid, else raise `InvalidLevel` listing every problem."""
@@ -394,6 +440,15 @@ class Level:
         across processes and versions of Python."""
         text = json.dumps(self.canonical(), sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _segment_distance(p: Sequence[float], a: Point, b: Point) -> float:
+    """Distance from point `p` to the segment a-b (float64)."""
+    (px, py), (ax, ay), (bx, by) = p, a, b
+    dx, dy = bx - ax, by - ay
+    length_sq = dx * dx + dy * dy
+    t = 0.0 if length_sq == 0 else max(0.0, min(1.0, ((px - ax) * dx + (py - ay) * dy) / length_sq))
+    return math.hypot(px - ax - t * dx, py - ay - t * dy)
 
 
 def fast_backend_refusal(level: Level) -> str | None:

@@ -122,6 +122,72 @@ def simulate_plan_pymunk(level: Level, plan: Plan, fps: int = C.PHYSICS_FPS) -> 
 STEP_FRAMES = 24
 """Frames the JAX plan simulator runs per step; a scene stops early at its next event."""
 
+CLICK_CHUNK = 16
+"""Clicks the JAX plan simulator reads per call of its (fixed-shape) click pass."""
+
+MAX_REMOVALS = C.MAX_ELIMINABLE
+"""Blocks a plan can remove: each effective click removes a distinct eliminable block."""
+
+
+@functools.cache
+def _click_pass():
+    """`_removals_chunk`, jitted (one compiled program for every plan length)."""
+    return jax.jit(_removals_chunk)
+
+
+def _removals_chunk(levels: LevelArrays, active, count, removed_frames, removed_blocks, click_frames, click_blocks):
+    """Apply one chunk of clicks with I-PHYRE's elimination rule (`rules.clicked_block`).
+
+    levels: batched LevelArrays (P); active: (P, MAX_BLOCKS) blocks still present; count: (P,)
+    removals so far; removed_frames/removed_blocks: (P, MAX_REMOVALS) the frame and block of each
+    removal so far (-1 = none); click_frames/click_blocks: (P, CLICK_CHUNK) int32 in plan order,
+    -1 = no click. Which block a click removes depends only on the clicks before it (physics
+    never changes which blocks are present), so this pass turns any plan into at most
+    `MAX_REMOVALS` (frame, block) removals for the physics."""
+
+    def one(level, active, count, rem_frames, rem_blocks, frames, blocks):
+        centres = rules.block_centres(level)
+
+        def click(carry, fb):
+            active, count, rem_frames, rem_blocks = carry
+            frame, block = fb
+            point = jnp.where(block >= 0, centres[jnp.maximum(block, 0)], 0.0)
+            hit = rules.clicked_block(level, active, point)
+            removes = hit >= 0
+            slot = jnp.arange(MAX_REMOVALS) == count
+            rem_frames = jnp.where(removes & slot, frame, rem_frames)
+            rem_blocks = jnp.where(removes & slot, hit, rem_blocks)
+            active = active & ~(jnp.arange(active.shape[0]) == hit)
+            return (active, count + removes.astype(jnp.int32), rem_frames, rem_blocks), None
+
+        carry, _ = jax.lax.scan(click, (active, count, rem_frames, rem_blocks), (frames, blocks))
+        return carry
+
+    return jax.vmap(one)(levels, active, count, removed_frames, removed_blocks, click_frames, click_blocks)
+
+
+def plan_removals(batch: LevelArrays, parsed: Sequence[Sequence[tuple[int, int]]]) -> tuple[np.ndarray, np.ndarray]:
+    """The (frame, block) removals of each parsed plan on its level of `batch` (P levels, at
+    least len(parsed)): two (P, MAX_REMOVALS) int32 arrays, -1 where a plan removes fewer
+    blocks. Clicks are read `CLICK_CHUNK` at a time, so every plan length runs the same
+    compiled program."""
+    padded = batch.ball.shape[0]
+    longest = max((len(p) for p in parsed), default=0)
+    active = batch.block_exists
+    count = jnp.zeros(padded, jnp.int32)
+    rem_frames = jnp.full((padded, MAX_REMOVALS), -1, jnp.int32)
+    rem_blocks = jnp.full((padded, MAX_REMOVALS), -1, jnp.int32)
+    run = _click_pass()
+    for start in range(0, longest, CLICK_CHUNK):
+        frames = np.full((padded, CLICK_CHUNK), -1, np.int32)
+        blocks = np.full((padded, CLICK_CHUNK), -1, np.int32)
+        for i, clicks in enumerate(parsed):
+            for m, (f, b) in enumerate(clicks[start:start + CLICK_CHUNK]):
+                frames[i, m], blocks[i, m] = f, b
+        active, count, rem_frames, rem_blocks = run(batch, active, count, rem_frames, rem_blocks,
+                                                    jnp.asarray(frames), jnp.asarray(blocks))
+    return np.asarray(rem_frames), np.asarray(rem_blocks)
+
 
 @functools.cache
 def _batch_runner(max_frames: int, fps: int, solver_iterations: int, contact_slots: int):
@@ -131,43 +197,46 @@ def _batch_runner(max_frames: int, fps: int, solver_iterations: int, contact_slo
         contact_slots=contact_slots))
 
 
-def _simulate_batch(levels: LevelArrays, click_frames, click_blocks, max_frames, fps, solver_iterations, contact_slots):
-    """levels: batched LevelArrays (P); click_frames/click_blocks: (P, M) int32, -1 = none.
-    Returns solve frame (P,) (-1 if unsolved) and ball positions (P, len(REPORT_TIMES_S), 2).
+def _simulate_batch(levels: LevelArrays, removed_frames, removed_blocks, max_frames, fps, solver_iterations, contact_slots):
+    """levels: batched LevelArrays (P); removed_frames/removed_blocks: (P, MAX_REMOVALS) int32
+    from `plan_removals`, -1 = none. Returns solve frame (P,) (-1 if unsolved) and ball
+    positions (P, len(REPORT_TIMES_S), 2).
 
-    Each scene advances from event to event (a click frame, a report frame, the time limit) in
-    runs of up to `STEP_FRAMES` frames, so the physics runs many frames per call."""
+    Each scene advances from event to event (a removal frame, a report frame, the time limit)
+    in runs of up to `STEP_FRAMES` frames, so the physics runs many frames per call; the loop
+    ends when every scene of the batch is solved or at the time limit."""
     params = jax_sim.PhysicsParams(dt=1.0 / fps, solver_iterations=solver_iterations, contact_slots=contact_slots)
     report = jnp.array([t * fps for t in REPORT_TIMES_S], jnp.int32)
-    n_clicks = click_frames.shape[1]
-    n_steps = -(-max_frames // STEP_FRAMES) + n_clicks + len(REPORT_TIMES_S) + 1
+    n_steps = -(-max_frames // STEP_FRAMES) + MAX_REMOVALS + len(REPORT_TIMES_S) + 1
 
     def one(level, frames, blocks):
         scene = jax_sim.Scene(level.block_a, level.block_b, level.ball[2])
-        centres = rules.block_centres(level)
         state = jax_sim.initial_state(level.ball[:2], level.block_exists)
         events = jnp.concatenate([jnp.where(blocks >= 0, frames, max_frames), report, jnp.array([max_frames])])
 
-        def step(carry, _):
-            state, frame, solve_frame, reported = carry
+        def step(carry):
+            state, frame, solve_frame, reported, k = carry
             running = solve_frame < 0
-            for m in range(n_clicks):
-                click = running & (frames[m] == frame) & (blocks[m] >= 0)
-                point = jnp.where(click, centres[jnp.maximum(blocks[m], 0)], 0.0)
-                state = jax_sim.eliminate(state, rules.clicked_block(level, state.block_active, point))
+            for m in range(MAX_REMOVALS):
+                due = running & (frames[m] == frame) & (blocks[m] >= 0)
+                state = jax_sim.eliminate(state, jnp.where(due, blocks[m], -1))
             next_event = jnp.min(jnp.where(events > frame, events, max_frames))
             budget = jnp.where(running, next_event - frame, 0)
             state, ran = jax_sim.run_frames(state, scene, params, STEP_FRAMES, budget, floor_y=C.WORLD_SIZE)
             frame = frame + ran
             solve_frame = jnp.where(running & rules.solved(state.position), frame, solve_frame)
             reported = jnp.where((report == frame)[:, None] & running, state.position[None, :], reported)
-            return (state, frame, solve_frame, reported), None
+            return state, frame, solve_frame, reported, k + 1
 
-        init = (state, jnp.int32(0), jnp.int32(-1), jnp.zeros((len(REPORT_TIMES_S), 2), jnp.float32))
-        (_, _, solve_frame, reported), _ = jax.lax.scan(step, init, None, length=n_steps)
+        def more(carry):
+            _, frame, solve_frame, _, k = carry
+            return (k < n_steps) & (solve_frame < 0) & (frame < max_frames)
+
+        init = (state, jnp.int32(0), jnp.int32(-1), jnp.zeros((len(REPORT_TIMES_S), 2), jnp.float32), jnp.int32(0))
+        _, _, solve_frame, reported, _ = jax.lax.while_loop(more, step, init)
         return solve_frame, reported
 
-    return jax.vmap(one)(levels, click_frames, click_blocks)
+    return jax.vmap(one)(levels, removed_frames, removed_blocks)
 
 
 def simulate_plans_jax(
@@ -180,7 +249,8 @@ def simulate_plans_jax(
 ) -> list[PlanResult]:
     """Simulate many plans as one batch on the JAX backend. `level` is one level for all
     plans or one level per plan. `pad_to` fixes the compiled batch size (callers that make
-    many calls pass their batch size). Raises `UserError` when the backend cannot run a level."""
+    many calls pass their batch size). Plans of any length run the same compiled programs
+    (`plan_removals`). Raises `UserError` when the backend cannot run a level."""
     levels = [level] * len(plans) if isinstance(level, Level) else list(level)
     if len(levels) != len(plans):
         raise ValueError(f"{len(levels)} levels for {len(plans)} plans")
@@ -193,19 +263,14 @@ def simulate_plans_jax(
             from_level(lv)
     except UnsupportedLevel as exc:
         raise UserError(str(exc)) from None
-    # Pad the batch (to a power of two up to 1024, then to a multiple of 1024) and the clicks
-    # (to at least two), so that repeated calls reuse a few compiled shapes.
-    width = max(2, max(len(p) for p in parsed))
+    # Pad the batch (to a power of two up to 1024, then to a multiple of 1024), so that
+    # repeated calls reuse a few compiled shapes.
     padded = max(8, 1 << (len(plans) - 1).bit_length()) if len(plans) <= 1024 else -(-len(plans) // 1024) * 1024
     if pad_to is not None:
         padded = max(pad_to, len(plans))
-    frames = np.full((padded, width), -1, np.int32)
-    blocks = np.full((padded, width), -1, np.int32)
-    for i, clicks in enumerate(parsed):
-        for m, (f, b) in enumerate(clicks):
-            frames[i, m], blocks[i, m] = f, b
     arrays += [arrays[0]] * (padded - len(arrays))
     batch = stack(arrays)
+    frames, blocks = plan_removals(batch, parsed)
     max_frames = int(round(C.TIME_LIMIT_S * fps))
     runner = _batch_runner(max_frames, fps, solver_iterations, contact_slots)
     solve, reported = runner(batch, jnp.asarray(frames), jnp.asarray(blocks))

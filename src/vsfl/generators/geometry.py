@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from vsfl.constants import MAX_ELIMINABLE, WORLD_SIZE
+from vsfl.game.level import MAX_BALL_RADIUS, MIN_BALL_RADIUS, MIN_BLOCK_LENGTH
 from vsfl.game.level_arrays import MAX_BLOCKS, LevelArrays
 
 NUM_SLOTS = MAX_BLOCKS + 1
@@ -85,15 +86,19 @@ def is_valid(level: LevelArrays) -> jnp.ndarray:
     """() bool, jittable: the padded level would pass `Level.validate`.
 
     The checks are those of `Level.validate` that a padded level can fail: end points and ball
-    centre inside the world and finite, no zero-length block, ball radius in (0, WORLD_SIZE/2],
+    centre inside the world and finite, blocks at least MIN_BLOCK_LENGTH long, ball radius in
+    [MIN_BALL_RADIUS, MAX_BALL_RADIUS],
     at most MAX_ELIMINABLE eliminable blocks, no eliminable padding slot, `num_blocks` consistent
     with `block_exists`. `check_levels` (host) is the authoritative check.
     """
     finite = jnp.all(jnp.isfinite(level.block_a)) & jnp.all(jnp.isfinite(level.block_b))
     finite = finite & jnp.all(jnp.isfinite(level.ball))
-    nonzero = jnp.any(level.block_a != level.block_b, axis=-1) | ~level.block_exists
+    along = level.block_a - level.block_b
+    long_enough = jnp.any(level.block_a != level.block_b, axis=-1)
+    long_enough &= jnp.sum(along * along, axis=-1) >= MIN_BLOCK_LENGTH * MIN_BLOCK_LENGTH
+    long_enough |= ~level.block_exists
     radius = level.ball[2]
-    radius_ok = (radius > 0.0) & (radius <= WORLD_SIZE / 2)
+    radius_ok = (radius >= MIN_BALL_RADIUS) & (radius <= MAX_BALL_RADIUS)
     eli_ok = (num_eliminable(level) <= MAX_ELIMINABLE) & ~jnp.any(level.eliminable & ~level.block_exists)
     exists_ok = jnp.all(level.block_exists == (jnp.arange(MAX_BLOCKS) < level.num_blocks))
-    return finite & in_world(level) & jnp.all(nonzero) & radius_ok & eli_ok & exists_ok
+    return finite & in_world(level) & jnp.all(long_enough) & radius_ok & eli_ok & exists_ok
