@@ -125,10 +125,10 @@ BAD_FILES: dict[str, tuple[object, str]] = {
     "deep_object": ('{"block": ' + '{"a": ' * 100_000 + "1" + "}" * 100_001, "json: nested deeper than 64"),
     "zero_length": (replace_block(4, [[500.0, 300.0], [500.0, 300.0]]), "block[4]: both end points are the same"),
     "ball_outside": (with_changes(ball=[[120.0, 601.0, 20.0]]), "ball[0][1]: 601 is outside the world"),
-    "ball_radius_zero": (with_changes(ball=[[120.0, 120.0, 0.0]]), "ball[0][2]: radius must be > 0, got 0"),
+    "ball_radius_zero": (with_changes(ball=[[120.0, 120.0, 0.0]]), "ball[0][2]: radius 0 is outside [1, 300] px"),
     "ball_radius_huge": (
         with_changes(ball=[[120.0, 120.0, 400.0]]),
-        "ball[0][2]: radius 400 is larger than half the world",
+        "ball[0][2]: radius 400 is outside [1, 300] px",
     ),
     "eli_length": (with_changes(eli=[1, 1, 0]), "eli: has 3 entries; expected 9"),
     "dynamic_length": (with_changes(dynamic=[0, 1]), "dynamic: has 2 entries; expected 9"),
@@ -234,7 +234,7 @@ def test_validate_lists_each_problem_of_a_file_on_its_own_line(tmp_path):
     assert result.stdout.splitlines() == [
         f"{path}: block[0][0][0]: -5 is outside the world [0, 600]",
         f"{path}: block[0][1][1]: 700 is outside the world [0, 600]",
-        f"{path}: ball[0][2]: radius must be > 0, got -1",
+        f"{path}: ball[0][2]: radius -1 is outside [1, 300] px",
         f"{path}: joint[0][1]: index 12 is out of range [0, 9)",
     ]
 

@@ -153,3 +153,16 @@ def test_simulate_bad_plans_file_is_one_line(level_file, tmp_path, content, need
     plans.write_bytes(content)
     line = _one_line_error(run("simulate", str(level_file), "--plans", str(plans)))
     assert line.startswith(f"vsfl: error: {plans}: {needle}"), line
+
+
+def test_simulate_long_plan_and_plans_file_errors_name_the_plan(level_file, tmp_path):
+    # 300 clicks (most on blocks already removed) run like the 2 that matter, on both backends
+    plan = [[0.5, 1], [3.3, 0]] + [[round(4 + i / 60, 4), i % 2] for i in range(300)]
+    for backend in ("jax", "pymunk"):
+        out = run("simulate", str(level_file), "--plan", json.dumps(plan), "--backend", backend)
+        assert out.returncode == 0, out.stderr
+        assert json.loads(out.stdout)["time_s"] == pytest.approx(6.25)
+    plans = tmp_path / "plans.json"
+    plans.write_text(json.dumps([[[0.5, 1]], [[0.5, 1], [0.7, 3]]]))
+    line = _one_line_error(run("simulate", str(level_file), "--plans", str(plans)))
+    assert line == f"vsfl: error: {plans}: plan 1: plan[1]: block 3 is fixed (not eliminable)"
