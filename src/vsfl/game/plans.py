@@ -173,19 +173,21 @@ def plan_removals(batch: LevelArrays, parsed: Sequence[Sequence[tuple[int, int]]
     compiled program."""
     padded = batch.ball.shape[0]
     longest = max((len(p) for p in parsed), default=0)
+    width = -(-longest // CLICK_CHUNK) * CLICK_CHUNK
+    frames = np.full((padded, width), -1, np.int32)
+    blocks = np.full((padded, width), -1, np.int32)
+    for i, clicks in enumerate(parsed):
+        if clicks:
+            frames[i, :len(clicks)], blocks[i, :len(clicks)] = np.asarray(clicks, np.int32).T
     active = batch.block_exists
     count = jnp.zeros(padded, jnp.int32)
     rem_frames = jnp.full((padded, MAX_REMOVALS), -1, jnp.int32)
     rem_blocks = jnp.full((padded, MAX_REMOVALS), -1, jnp.int32)
     run = _click_pass()
-    for start in range(0, longest, CLICK_CHUNK):
-        frames = np.full((padded, CLICK_CHUNK), -1, np.int32)
-        blocks = np.full((padded, CLICK_CHUNK), -1, np.int32)
-        for i, clicks in enumerate(parsed):
-            for m, (f, b) in enumerate(clicks[start:start + CLICK_CHUNK]):
-                frames[i, m], blocks[i, m] = f, b
+    for start in range(0, width, CLICK_CHUNK):
+        chunk = slice(start, start + CLICK_CHUNK)
         active, count, rem_frames, rem_blocks = run(batch, active, count, rem_frames, rem_blocks,
-                                                    jnp.asarray(frames), jnp.asarray(blocks))
+                                                    jnp.asarray(frames[:, chunk]), jnp.asarray(blocks[:, chunk]))
     return np.asarray(rem_frames), np.asarray(rem_blocks)
 
 
