@@ -14,6 +14,7 @@ from __future__ import annotations
 from typing import Any
 
 from vsfl.constants import MAX_OBJECTS, WORLD_SIZE
+from vsfl.game.level import MAX_BALL_RADIUS, MIN_BALL_RADIUS
 
 MAX_BLOCKS_IN_REPLY = MAX_OBJECTS - 1
 """The prompt says at most 11 blocks (12 objects with the ball)."""
@@ -27,7 +28,7 @@ def _fixed_array(items: list[dict[str, Any]]) -> dict[str, Any]:
     return {"type": "array", "prefixItems": items, "items": False, "minItems": len(items), "maxItems": len(items)}
 
 
-FULL_RADIUS_RANGE = (1, int(WORLD_SIZE // 2))
+FULL_RADIUS_RANGE = (int(MIN_BALL_RADIUS), int(MAX_BALL_RADIUS))
 """Every radius `Level.validate()` accepts."""
 
 
