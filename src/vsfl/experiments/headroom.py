@@ -273,12 +273,11 @@ def random_rollout_plan(level: Level, level_index: int, rollout: int, seed: int,
 def shorten_plan(level: Level, plan: list[list[float]]) -> list[list[float]] | None:
     """`plan` with clicks dropped one at a time while it still solves on the JAX simulator (each
     round simulates every one-click-shorter plan as one batch and keeps the first that solves);
-    None when `plan` itself does not solve there. Batches keep one compiled shape (64 plans of
-    40 click slots, more than the 38 decisions of an episode)."""
-    width = max(40, len(plan))  # >= 38 decisions: one compiled shape for every level
+    None when `plan` itself does not solve there. Batches keep one compiled shape (64 plans;
+    the plan length is data, `vsfl.game.plans.plan_removals`)."""
 
     def run(plans):
-        return [r.solved for r in simulate_plans_jax(level, plans, pad_to=64, click_width=width)]
+        return [r.solved for r in simulate_plans_jax(level, plans, pad_to=64)]
 
     if not run([plan])[0]:
         return None

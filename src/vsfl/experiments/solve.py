@@ -4,7 +4,10 @@ Candidates are plans a policy could play: clicks on the decision grid (every
 ``frame_skip * action_repeat / fps`` = 0.4 s), distinct eliminable blocks, strictly increasing
 times, with 0, 1, ... `max_clicks` clicks. All candidates of a click count are simulated as
 batches on the JAX backend; the answer is a solving plan with the fewest clicks, then the
-earliest solve time. It is confirmed on the pymunk reference.
+earliest solve time, that the pymunk reference confirms: the best `CONFIRM` solving plans of a
+click count are played on pymunk in order of their solve time, and the first that pymunk also
+solves is the answer. Plans pymunk rejects are counted (`Solution.rejected_by_pymunk`); on a
+level whose ball starts clear of the blocks the two backends agree and there are none.
 
 With ``stop_at_first`` (existence is all that is asked, `vsfl headroom`) the search stops at the
 first plan, in candidate order, that solves on the JAX backend and is confirmed on pymunk
@@ -17,6 +20,7 @@ was simulated (-1: not even the empty plan).
 from __future__ import annotations
 
 import dataclasses
+import heapq
 import itertools
 import math
 import time
@@ -30,6 +34,8 @@ from vsfl.game.plans import PlanResult, simulate_plan_pymunk, simulate_plans_jax
 from vsfl.physics.pymunk_backend import PymunkGame
 
 DECISION_S = C.FRAME_SKIP * C.ACTION_REPEAT / C.PHYSICS_FPS
+CONFIRM = 16
+"""Solving plans of one click count played on pymunk, at most, before trying more clicks."""
 
 
 @dataclasses.dataclass
@@ -45,6 +51,7 @@ class Solution:
     candidates_tried: int
     searched_clicks: int = -1
     cut: bool = False
+    rejected_by_pymunk: int = 0
 
     def to_json(self) -> dict:
         return {
@@ -54,6 +61,7 @@ class Solution:
             "candidates_tried": self.candidates_tried,
             "searched_clicks": self.searched_clicks,
             "cut": self.cut,
+            "rejected_by_pymunk": self.rejected_by_pymunk,
         }
 
 
@@ -87,42 +95,60 @@ def search_solution(level: Level, max_clicks: int = 2, batch_size: int = 1024,
     returned, its `reference` unsolved). `time_budget_s`: stop between batches once spent."""
     level.check()
     deadline = None if time_budget_s is None else time.perf_counter() + time_budget_s
-    tried, searched, confirmations = 0, -1, 0
+    tried, searched, confirmations, rejected = 0, -1, 0, 0
     unconfirmed: tuple[list, PlanResult, PlanResult] | None = None
+
+    def confirmed_best(best: list) -> Solution | None:
+        """The earliest-solving plan of `best` that pymunk confirms (counting the rejected)."""
+        nonlocal rejected
+        for _, _, plan, result in sorted(best, reverse=True):
+            reference = simulate_plan_pymunk(level, plan)
+            if reference.solved:
+                return Solution(plan, result, reference, tried, searched, rejected_by_pymunk=rejected)
+            rejected += 1
+        return None
+
     for clicks in range(max_clicks + 1):
-        best: tuple[float, list, PlanResult] | None = None
+        # the CONFIRM earliest solving plans, a heap whose root is the latest of them (keys negated)
+        best: list[tuple[float, int, list, PlanResult]] = []
         for batch in _batches(level, clicks, batch_size):
             if deadline is not None and time.perf_counter() > deadline:
                 if unconfirmed is not None:
                     return Solution(*unconfirmed, tried, searched, cut=True)
-                if best is not None:  # the best of the click count's plans simulated so far
-                    _, plan, result = best
-                    return Solution(plan, result, simulate_plan_pymunk(level, plan), tried, searched, cut=True)
-                return Solution(None, None, None, tried, searched, cut=True)
+                found = confirmed_best(best) if best else None  # the click count's plans simulated so far
+                if found is not None:
+                    return dataclasses.replace(found, cut=True)
+                return Solution(None, None, None, tried, searched, cut=True, rejected_by_pymunk=rejected)
             pad = batch_size if len(batch) == batch_size else None
-            for plan, result in zip(batch, simulate_plans_jax(level, batch, pad_to=pad)):
+            for index, (plan, result) in enumerate(zip(batch, simulate_plans_jax(level, batch, pad_to=pad))):
                 if not result.solved:
                     continue
                 if stop_at_first and confirmations < max_confirmations:
                     confirmations += 1
                     reference = simulate_plan_pymunk(level, plan)
                     if reference.solved:
-                        return Solution(plan, result, reference, tried + len(batch), clicks - 1)
+                        return Solution(plan, result, reference, tried + len(batch), clicks - 1,
+                                        rejected_by_pymunk=rejected)
+                    rejected += 1
                     unconfirmed = unconfirmed or (plan, result, reference)
-                if best is None or result.time_s < best[0]:
-                    best = (result.time_s, plan, result)
+                entry = (-result.time_s, -(tried + index), plan, result)
+                if len(best) < CONFIRM:
+                    heapq.heappush(best, entry)
+                elif entry > best[0]:
+                    heapq.heapreplace(best, entry)
             tried += len(batch)
             if progress:
                 progress(len(batch))
         searched = clicks
         if stop_at_first and unconfirmed is not None and confirmations >= max_confirmations:
-            return Solution(*unconfirmed, tried, searched)
-        if best is not None and not stop_at_first:
-            _, plan, result = best
-            return Solution(plan, result, simulate_plan_pymunk(level, plan), tried, clicks)
+            return Solution(*unconfirmed, tried, searched, rejected_by_pymunk=rejected)
+        if best and not stop_at_first:
+            found = confirmed_best(best)
+            if found is not None:
+                return found
     if unconfirmed is not None:
-        return Solution(*unconfirmed, tried, searched)
-    return Solution(None, None, None, tried, searched)
+        return Solution(*unconfirmed, tried, searched, rejected_by_pymunk=rejected)
+    return Solution(None, None, None, tried, searched, rejected_by_pymunk=rejected)
 
 
 COVER_MARGIN_PX = 0.5
