@@ -144,6 +144,7 @@ def test_legacy_checkpoints_load_with_the_finite_check_only(tmp_path):
     np.testing.assert_array_equal(np.asarray(params["actor"]["w"]), 1.5)
     state, step = checkpoint.restore_state(tmp_path, checkpoint.abstract_of(toy_state()))
     assert step == 3 and info == INFO
+    np.testing.assert_array_equal(np.asarray(state.runner.params["actor"]["w"]), 1.5)
     # weights holding NaN (what garbled bytes gave before manifests) are refused
     bad = toy_state(1.0)
     bad = bad.replace(runner=bad.runner.replace(params={**bad.runner.params,

@@ -257,10 +257,10 @@ def test_builds_for_every_vector_width_compute_the_same_functions(march, instruc
         pytest.skip(f"this CPU cannot run a {instruction_set} build")
     env = {**os.environ, native_build.MARCH_ENV: march, "VSFL_CACHE_DIR": str(tmp_path)}
     report = subprocess.run([sys.executable, "-c", "from vsfl.ppo import native; print(native.instruction_set())"],
-                            env=env, capture_output=True, text=True, timeout=600)
+                            env=env, capture_output=True, text=True, timeout=600, check=False)
     assert report.stdout.strip() == instruction_set, report.stderr[-2000:]
     tests = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", __file__, "-k", TILE_TESTS],
-                           env=env, capture_output=True, text=True, timeout=900)
+                           env=env, capture_output=True, text=True, timeout=900, check=False)
     assert tests.returncode == 0, tests.stdout[-3000:]
     summary = tests.stdout.strip().splitlines()[-1]
     assert re.fullmatch(r"\d+ passed, \d+ deselected in .*", summary), summary  # none skipped or failed

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import typer
 
+from vsfl.checks import AT_LEAST_ONE, TEMPERATURE, number_range
 from vsfl.commands.generate import (
     API_KEY_ENV_OPTION,
     BASE_URL_OPTION,
@@ -23,7 +24,6 @@ from vsfl.commands.generate import (
     model_spec_from_options,
     terminate_as_interrupt,
 )
-from vsfl.checks import AT_LEAST_ONE, TEMPERATURE, number_range
 
 
 def register(app: typer.Typer) -> None:

@@ -76,8 +76,7 @@ def decode(data: bytes, source: str | None = None) -> str:
     for bom, name in _OTHER_BOMS:
         if data.startswith(bom):
             raise JsonInputError("file", f"{name} text; save it as UTF-8", source)
-    if data.startswith(_UTF8_BOM):
-        data = data[len(_UTF8_BOM) :]
+    data = data.removeprefix(_UTF8_BOM)
     nul = data.find(b"\x00")
     if nul != -1:
         raise JsonInputError("file", f"NUL byte at byte {nul} (UTF-16 or binary?); save it as UTF-8 text", source)
@@ -125,8 +124,7 @@ def _find_bad(value: Any, parts: list[str | int]) -> tuple[list[str | int], _Bad
 
 def parse(text: str, source: str | None = None) -> Any:
     """Parse JSON `text` as the module docstring says; raises `JsonInputError`."""
-    if text.startswith("\ufeff"):
-        text = text[1:]
+    text = text.removeprefix("\ufeff")
     try:
         text.encode("utf-8")
     except UnicodeEncodeError as exc:  # lone surrogates: bytes that were not UTF-8 (argv, a str)

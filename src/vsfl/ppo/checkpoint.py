@@ -351,7 +351,8 @@ def _restore_item(folder: Path, item: str, abstract: Any = None, status: str = "
             raise DamagedCheckpoint(folder, item, f"cannot be restored ({_first_line(exc)})") from None
         raise UserError(f"checkpoint {folder} does not match this run's {item}: {_first_line(exc)}") from None
     except Exception as exc:  # tensorstore and orbax raise many types for unreadable data
-        raise DamagedCheckpoint(folder, item, f"cannot be restored ({_first_line(exc)})") from None
+        # chained, not `from None`: with no narrower type to name, the original error is kept for debugging
+        raise DamagedCheckpoint(folder, item, f"cannot be restored ({_first_line(exc)})") from exc
 
 
 def load_policy(path: str | Path) -> tuple[PPOConfig, Networks, dict, dict]:

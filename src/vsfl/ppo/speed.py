@@ -190,8 +190,8 @@ def format_report(results: dict) -> list[str]:
     lines = []
     if "machine" in results:
         m = results["machine"]
-        lines += [f"Machine: {m['cpu']}, {m['cores']} cores; native kernels built for {m['physics_kernel']} "
-                  f"(physics) and {m['network_kernel']} (networks).", ""]
+        lines += [(f"Machine: {m['cpu']}, {m['cores']} cores; native kernels built for {m['physics_kernel']} "
+                   f"(physics) and {m['network_kernel']} (networks)."), ""]
     lines += ["| phase | vsfl (JAX) | baseline (SB3 + iphyre) | ratio | target |", "|---|---|---|---|---|"]
 
     def ratio(a, b):
