@@ -26,7 +26,7 @@ def filled_buffer(scores, capacity=None, temperature=0.3, rho=0.3):
 
 
 def test_replay_distribution_matches_the_reference_values():
-    # REFERENCE.md §3 / issue 4: beta 0.3, rho 0.3, scores inserted in this order, one tick per insert.
+    # docs/references.md §4 / issue 4: beta 0.3, rho 0.3, scores inserted in this order, one tick per insert.
     buf = filled_buffer([0.1, 0.5, 0.3, 0.9])
     p = np.asarray(B.replay_distribution(buf, temperature=0.3, staleness_coef=0.3), np.float64)
     np.testing.assert_array_equal(np.round(p, 3), [0.156, 0.161, 0.066, 0.617])

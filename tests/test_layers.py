@@ -1,4 +1,4 @@
-"""Layers import only downward (STYLE.md): a module never imports a layer above its own."""
+"""Layers import only downward (docs/references.md §7): a module never imports a layer above its own."""
 
 import ast
 from pathlib import Path

@@ -1,4 +1,4 @@
-"""One source of truth for the constants of the I-PHYRE game (I-PHYRE 0.2.3, REFERENCE.md §1).
+"""One source of truth for the constants of the I-PHYRE game (I-PHYRE 0.2.3, docs/references.md §2).
 
 Every layer imports its world size, object limits, physical constants and colours from here.
 Units: pixels, seconds, pixel/s^2; the world's origin is the top-left corner and y points down.

@@ -9,7 +9,7 @@ level is *seen*: once per `insert` call (accepted or not) and once per level dra
 counter` (the value after the tick). Staleness of slot i is therefore ``counter - timestamps[i]``:
 0 for the level seen last, growing by one for every level seen since.
 
-Replay distribution (Jiang et al., "Prioritized Level Replay"; REFERENCE.md §3), over filled
+Replay distribution (Jiang et al., "Prioritized Level Replay"; docs/references.md §4), over filled
 slots only::
 
     h_i   = rank_i ** (-1 / temperature)       rank 1 = highest score (ties: lower slot first)

@@ -3,7 +3,7 @@
 Rollout arrays are time-major, shape [T, B] (T policy steps of B envs). ``dones[t, b]`` is True
 when step t ended env b's episode (solved or timed out); the next step starts a new episode.
 
-Episode averaging (REFERENCE.md §3, as JaxUED does it): a per-step quantity is averaged over the
+Episode averaging (docs/references.md §4, as JaxUED does it): a per-step quantity is averaged over the
 steps of each finished episode, then over the finished episodes of the env. An env with no
 finished episode in the rollout (its one episode still running at the end) falls back to the
 mean over all its T steps, so its score stays finite; `episodes_finished` says which case it is.

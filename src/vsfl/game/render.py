@@ -7,7 +7,7 @@ The picture is the one I-PHYRE shows: `space.debug_draw` of pymunk 6's pygame ba
 with a dark line from the centre to the rim at the ball's angle, joints and springs purple.
 The rasterisation reimplements pygame 2.6's integer rules (filled circles, thick lines, filled
 polygons, single-pixel lines, Wu anti-aliased lines for constraints), so at size 600 the
-template renders pixel-identical to ``shared/hole_hard_reference.png``, the reference
+template renders pixel-identical to ``tests/data/hole_hard_reference.png``, the reference
 renderer's picture of it. Shapes crossing the picture's edge are clipped pixel by pixel; pygame
 clips thin lines geometrically first, so there a 1-px angle or constraint line may differ by a
 pixel from pygame's.

@@ -7,7 +7,7 @@
 - `make_evaluate(env_params, networks, greedy) -> evaluate`: first-episode success of each level
   over a number of independent episodes (zero-shot evaluation).
 
-Scores follow the public implementations (REFERENCE.md §3): a statistic of an episode is its
+Scores follow the public implementations (docs/references.md §4): a statistic of an episode is its
 mean over the episode's steps; a level's score is the mean over its episodes in the rollout,
 the unfinished last one included (its advantages bootstrap from the critic).
 """

@@ -36,7 +36,7 @@ STRUCTURED_DIALECTS = ("openai", "llama-cpp", "gbnf", "none")
   "strict": false}}`` (OpenAI, vLLM, Ollama >= 0.5, LM Studio). Not strict because OpenAI's
   strict mode refuses the ``prefixItems`` that the config's fixed-length arrays need;
 - ``llama-cpp``: ``response_format={"type": "json_object", "schema": {...}}``, the form
-  llama-cpp-python's server takes (it answers HTTP 500 to ``json_schema``, REFERENCE.md §4);
+  llama-cpp-python's server takes (it answers HTTP 500 to ``json_schema``, docs/references.md §5);
 - ``gbnf``: ``"grammar": "<GBNF>"`` compiled from the schema by `vsfl.generators.vlm.gbnf`
   (llama.cpp servers): bounded integers and compact JSON, which llama-cpp-python's own schema
   converter does not give. The embedded model uses it;
