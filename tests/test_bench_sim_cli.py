@@ -15,6 +15,7 @@ def run_cli(*args):
                           check=False, capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not native.available(), reason="the native kernel cannot be built here")
 def test_bench_sim_measures_both_kernels_and_the_references(tmp_path):
     out = tmp_path / "sim.json"

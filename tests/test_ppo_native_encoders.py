@@ -249,6 +249,7 @@ TILE_TESTS = ("features_match or weight_gradients_match or tower_forward_matches
     ("haswell", "AVX2", {"avx2", "fma"}),
     ("skylake-avx512", "AVX-512", {"avx512f", "avx512bw", "avx512dq", "avx512vl"}),
 ])
+@pytest.mark.slow
 def test_builds_for_every_vector_width_compute_the_same_functions(march, instruction_set, needs, tmp_path):
     """The register tiles take their shapes from the target's registers (towers.cc): the kernel
     built for SSE2, AVX2 and AVX-512 (where this CPU runs it) passes the XLA comparisons, and

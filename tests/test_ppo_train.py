@@ -39,6 +39,7 @@ def uninterrupted(trainer, tmp_path_factory):
     return run_dir, state
 
 
+@pytest.mark.slow
 def test_tiny_run_learns_to_click_at_once(trainer, uninterrupted):
     run_dir, state = uninterrupted
     lines = [json.loads(line) for line in (run_dir / METRICS_FILE).read_text().splitlines()]
@@ -59,6 +60,7 @@ def test_tiny_run_learns_to_click_at_once(trainer, uninterrupted):
     assert int(state.runner.score_steps[0]) == 0
 
 
+@pytest.mark.slow
 def test_resume_after_a_kill_equals_the_uninterrupted_run(trainer, uninterrupted, tmp_path):
     full_dir, full_state = uninterrupted
     run_training(trainer, tmp_path, seeds=[3], progress=False, stop_after_chunks=1)  # "killed" after chunk 1
@@ -75,6 +77,7 @@ def test_resume_after_a_kill_equals_the_uninterrupted_run(trainer, uninterrupted
     assert (tmp_path / METRICS_FILE).read_text() == (full_dir / METRICS_FILE).read_text()
 
 
+@pytest.mark.slow
 def test_policy_rebuilds_from_the_checkpoint_alone(uninterrupted):
     run_dir, state = uninterrupted
     config, networks, params, info = checkpoint.load_policy(run_dir)
@@ -85,6 +88,7 @@ def test_policy_rebuilds_from_the_checkpoint_alone(uninterrupted):
     np.testing.assert_array_equal(np.asarray(got), np.asarray(expected))
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_changed_config_and_a_fresh_run_refuses_an_used_folder(uninterrupted):
     run_dir, _ = uninterrupted
     other = make_trainer(CONFIG.replace(learning_rate=5e-4), level_source=constant_level_source(TRIVIAL))
