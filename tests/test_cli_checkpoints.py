@@ -28,6 +28,9 @@ from vsfl.ppo.networks import make_networks
 from vsfl.ppo.runner import init_runner
 from vsfl.ppo.train import TrainState
 
+# Every test here starts vsfl subprocesses (most of them train): all of it is the slow tier.
+pytestmark = pytest.mark.slow
+
 VSFL = [sys.executable, "-m", "vsfl.cli"]
 CONFIG = get_preset("tiny").ppo_config()
 FALLS = Level(blocks=(((100.0, 500.0), (200.0, 500.0)),), balls=((400.0, 100.0, 10.0),), eli=(0, 0), dynamic=(0, 1))
@@ -176,7 +179,6 @@ def test_eval_and_finetune_of_a_damaged_checkpoint_are_one_line_and_exit_2(env, 
     assert not (tmp_path / "e-garbled").exists() and not (tmp_path / "ft").exists()
 
 
-@pytest.mark.slow
 def test_a_legacy_checkpoint_still_evaluates(env, source_run, levels_folder, tmp_path):
     shutil.copytree(source_run, tmp_path / "legacy")
     make_legacy(tmp_path / "legacy")
@@ -201,7 +203,6 @@ def stopped_run(env, tmp_path_factory):
     return out, result
 
 
-@pytest.mark.slow
 def test_eval_suites_none_alone_trains_without_evaluation(stopped_run):
     out, result = stopped_run
     assert "no zero-shot evaluation" in result.stderr and "stopped" in result.stderr
@@ -210,7 +211,6 @@ def test_eval_suites_none_alone_trains_without_evaluation(stopped_run):
     assert json.loads((out / "run.json").read_text())["eval"]["suites"] == []
 
 
-@pytest.mark.slow
 def test_the_same_command_again_resumes_from_the_newest_intact_checkpoint(env, stopped_run, tmp_path):
     out, _ = stopped_run
     fallback = tmp_path / "fallback"
@@ -238,7 +238,6 @@ def test_the_same_command_again_resumes_from_the_newest_intact_checkpoint(env, s
     assert checkpoint.iterations(unstarted) == [2]
 
 
-@pytest.mark.slow
 def test_another_command_on_a_run_folder_is_refused_with_the_command_to_use(env, stopped_run, tmp_path):
     out, _ = stopped_run
     all_damaged = tmp_path / "all-damaged"

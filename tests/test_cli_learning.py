@@ -25,6 +25,9 @@ from PIL import Image
 from vsfl.curriculum.registry import METHODS, POOL_METHODS
 from vsfl.game.level import Level
 
+# Every test here starts vsfl subprocesses (most of them train): all of it is the slow tier.
+pytestmark = pytest.mark.slow
+
 VSFL = [sys.executable, "-m", "vsfl.cli"]
 TINY_STEPS = 8 * 32 * 4  # the tiny preset's budget: 4 training iterations of 8 envs x 32 steps
 FALLS = Level(blocks=(((100.0, 500.0), (200.0, 500.0)),), balls=((400.0, 100.0, 10.0),), eli=(0, 0), dynamic=(0, 1))
@@ -90,7 +93,6 @@ def runs(env, levels_folder, tmp_path_factory):
     return root, dict(zip(METHODS, results[: len(METHODS)])), results[-1]
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("method", METHODS)
 def test_every_method_trains_end_to_end(runs, method):
     root, results, _ = runs
@@ -128,7 +130,6 @@ def test_every_method_trains_end_to_end(runs, method):
         assert info["pool"] is None
 
 
-@pytest.mark.slow
 def test_resume_after_a_stop_equals_the_uninterrupted_run(env, runs):
     root, _, split = runs
     assert "stopped" in split.stderr
@@ -146,7 +147,6 @@ def test_resume_after_a_stop_equals_the_uninterrupted_run(env, runs):
         assert (root / "plr-split" / name).read_text() == (root / "plr" / name).read_text()
 
 
-@pytest.mark.slow
 def test_eval_of_a_checkpoint_on_a_two_level_folder(env, runs, levels_folder, tmp_path):
     root, _, _ = runs
     checkpoint_dir = max((root / "dr" / "checkpoints").iterdir(), key=lambda p: int(p.name))
@@ -182,7 +182,6 @@ def finetunes(env, runs, levels_folder, tmp_path_factory):
     return out
 
 
-@pytest.mark.slow
 def test_finetune_multi_task_with_a_swapped_critic(finetunes):
     info = json.loads((finetunes / "multi" / "run.json").read_text())
     assert info["kind"] == "finetune" and info["mode"] == "multi"
@@ -194,7 +193,6 @@ def test_finetune_multi_task_with_a_swapped_critic(finetunes):
     assert evals[0]["iteration"] == 0 and all(line["eval/finetune/levels"] == [1.0, 0.0] for line in evals)
 
 
-@pytest.mark.slow
 def test_finetune_single_task_runs_one_lane_per_level(finetunes):
     metric_lines = lines(finetunes / "single" / "metrics.jsonl")
     assert {(line["seed"], line["level"]) for line in metric_lines} == {(0, "falls"), (0, "stuck")}
@@ -204,7 +202,6 @@ def test_finetune_single_task_runs_one_lane_per_level(finetunes):
     assert max(line["train_steps"] for line in evals) == 512
 
 
-@pytest.mark.slow
 def test_plot_writes_every_figure(env, runs, finetunes, tmp_path):
     root, _, _ = runs
     result = run(env, "plot", *(root / m for m in METHODS), finetunes / "multi", finetunes / "single",
@@ -273,7 +270,6 @@ def test_train_pool_with_a_number_python_cannot_read_is_one_line(env, tmp_path):
         assert len(err) == 1 and err[0].startswith(f"vsfl: error: {tmp_path / name}.jsonl{needle}"), (name, err)
 
 
-@pytest.mark.slow
 def test_demo_solves_trains_v_sfl_on_the_default_pool_evaluates_and_plots(env, tmp_path):
     """The README's main job (`make demo` runs it with the cpu preset), here on the tiny preset:
     the plan, a finished V-SFL run on the shipped pool evaluated on every present suite, the

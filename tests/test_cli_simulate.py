@@ -69,6 +69,7 @@ def test_simulate_rejects_bad_plans_with_one_line(level_file, plan, message):
     assert out.stderr.count("\n") == 1 and "Traceback" not in out.stderr
 
 
+@pytest.mark.slow
 def test_simulate_bad_files(tmp_path):
     out = run("simulate", str(tmp_path / "missing.json"), "--plan", "[]")
     assert out.returncode == 2 and "missing.json: file: no such file" in out.stderr
@@ -84,6 +85,7 @@ def test_simulate_bad_files(tmp_path):
     assert ok.returncode == 0 and json.loads(ok.stdout)["solved"] is True  # nothing holds the balls
 
 
+@pytest.mark.slow
 def test_demo_finds_a_plan_and_writes_png_gif_json(tmp_path):
     out = run("demo", "-o", str(tmp_path), "--no-train")  # training: tests/test_cli_learning.py
     assert out.returncode == 0, out.stderr

@@ -146,7 +146,8 @@ def in_pool(levels):
     return np.isin(np.asarray(levels.ball[:, 0]), np.asarray(POOL.ball[:, 0]))
 
 
-@pytest.mark.parametrize("method", list(SMALL_CONFIGS))
+@pytest.mark.parametrize("method", [pytest.param(m, marks=pytest.mark.slow) if m in ("v-plr", "v-accel") else m
+                                    for m in SMALL_CONFIGS])
 def test_every_method_steps_under_jit_deterministically(method):
     built = build(method)
     state_a, runner_a, history_a = run(method, 4, seed=1, built=built)

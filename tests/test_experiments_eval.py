@@ -87,6 +87,7 @@ def test_a_snapshot_reads_back_the_same_levels(tmp_path):
     assert level_set("other", [("b", FALLS), ("a", template())]).content_hash() != original.content_hash()
 
 
+@pytest.mark.slow
 def test_outcomes_that_do_not_depend_on_the_policy(folder, params):
     networks, lane_params = params
     levels = load_level_set(str(folder))

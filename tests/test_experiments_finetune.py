@@ -38,6 +38,7 @@ def two_runs(tmp_path_factory):
     return root, a, b, c
 
 
+@pytest.mark.slow
 def test_critic_swap_keeps_the_actor_and_takes_the_other_critic(two_runs):
     root, a, b, _ = two_runs
     spec, levels = ft.resolve_spec(str(root / "a"), "handmade", 512, preset="tiny", critic_from=str(root / "b"))
@@ -54,12 +55,14 @@ def test_critic_swap_keeps_the_actor_and_takes_the_other_critic(two_runs):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 
+@pytest.mark.slow
 def test_a_critic_run_with_other_seeds_is_refused(two_runs):
     root, _, _, _ = two_runs
     with pytest.raises(UserError, match="has 3 seeds; the source has 2"):
         ft.resolve_spec(str(root / "a"), "handmade", 512, preset="tiny", critic_from=str(root / "c"))
 
 
+@pytest.mark.slow
 def test_single_task_lanes_are_seed_major_and_specs_split_on_commas(two_runs):
     root, _, _, _ = two_runs
     spec, levels = ft.resolve_spec(str(root / "a"), "procedural-shift,procedural-rotate", None, preset="tiny",

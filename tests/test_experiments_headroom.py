@@ -45,6 +45,7 @@ def computed(tmp_path_factory):
     return tiny, folder, data
 
 
+@pytest.mark.slow
 def test_headroom_of_levels_with_known_answers(computed):
     tiny, folder, data = computed
     entries = {e["name"]: e for e in data["levels"]}
@@ -72,6 +73,7 @@ def test_headroom_of_levels_with_known_answers(computed):
     assert found.summary()["unknown"] == pytest.approx(0.25)
 
 
+@pytest.mark.slow
 def test_the_random_rate_is_the_grounding_metric(computed):
     from vsfl.grounding.sample_complexity import random_policy_success
 
@@ -80,6 +82,7 @@ def test_the_random_rate_is_the_grounding_metric(computed):
     assert [e["random_successes"] for e in data["levels"]] == sc.successes.tolist()
 
 
+@pytest.mark.slow
 def test_a_rerun_resumes_from_the_file(computed, monkeypatch):
     tiny, folder, data = computed
     monkeypatch.setattr(H, "level_headroom", lambda *a, **k: pytest.fail("a finished level was searched again"))
@@ -90,6 +93,7 @@ def test_a_rerun_resumes_from_the_file(computed, monkeypatch):
     assert again["levels"] == data["levels"]
 
 
+@pytest.mark.slow
 def test_a_stale_or_incomplete_file_is_refused(computed, tmp_path):
     tiny, folder, _ = computed
     changed = level_set("tiny", [("falls", FALLS), ("one-click", ONE_CLICK), ("stuck-one", STUCK_ONE),
@@ -106,6 +110,7 @@ def test_a_stale_or_incomplete_file_is_refused(computed, tmp_path):
     assert H.lookup(level_set("other", [("falls", FALLS)]), folder) == (None, None)  # no file: n/a, no note
 
 
+@pytest.mark.slow
 def test_a_merged_set_takes_its_parts_headroom(computed):
     from vsfl.experiments.testsets import merge_sets
 

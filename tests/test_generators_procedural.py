@@ -42,6 +42,7 @@ def test_ball_exclusion_rule_boundaries():
         assert not bool(P.ball_included(with_ball(x, y)))
 
 
+@pytest.mark.slow
 def test_raw_rotate_draws_do_get_excluded():
     """Before the rules some Rotate draws put the ball outside [20, 580] (so the rule matters)."""
     keys = jax.random.split(jax.random.key(0), 5000)

@@ -64,6 +64,7 @@ def test_invalid_level_in_a_json_list(tmp_path):
     assert_one_line_error(run("ground", pool, "--out", tmp_path / "out"), "levels.json entry 1", "900")
 
 
+@pytest.mark.slow
 def test_unknown_suite_generator_and_empty_folder(tmp_path):
     assert_one_line_error(run("ground", "no-such-suite", "--out", tmp_path / "out"), "no-such-suite")
     assert_one_line_error(run("ground", "nogen:5", "--out", tmp_path / "out"), "unknown generator")
@@ -72,6 +73,7 @@ def test_unknown_suite_generator_and_empty_folder(tmp_path):
     assert_one_line_error(run("ground", empty, "--out", tmp_path / "out"), "no *.json level files")
 
 
+@pytest.mark.slow
 def test_bad_embedder_example_and_out(tmp_path):
     assert_one_line_error(run("ground", "template:2", "--out", tmp_path / "o1", "--embedder", "clip"), "--clip-weights")
     assert_one_line_error(run("ground", "template:2", "--out", tmp_path / "o2", "--embedder", "resnet"), "--embedder")
@@ -88,6 +90,7 @@ def test_bad_embedder_example_and_out(tmp_path):
 NOT_CLIP = re.compile(r"(?<!not )CLIP")
 
 
+@pytest.mark.slow
 def test_small_run_over_several_pool_forms_and_resume(tmp_path):
     folder = tmp_path / "level-folder"
     folder.mkdir()
@@ -141,6 +144,7 @@ def test_small_run_over_several_pool_forms_and_resume(tmp_path):
         assert again["pools"][name]["semantic"] == summary["pools"][name]["semantic"]
 
 
+@pytest.mark.slow
 def test_suite_pool_and_example_file(tmp_path):
     example = tmp_path / "example.json"
     sample_levels("random", 6, 1)[0].save(example)

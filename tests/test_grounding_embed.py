@@ -151,6 +151,7 @@ def test_clip_missing_weights_file_is_a_user_error(tmp_path):
 
 
 # ------------------------------------------------------------------------------------ t-SNE
+@pytest.mark.slow
 def test_tsne_is_seeded_and_separates_distinct_sets():
     rng = np.random.default_rng(0)
     a = rng.normal(0, 0.05, (30, 8)) + np.eye(8)[0]

@@ -81,6 +81,7 @@ def test_decide_is_env_step():
                 np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow
 def test_early_stopped_queue_equals_full_length_rollouts():
     """Per-episode success of the early-stopped queue = full 15 s rollouts on env.step, for the
     template, random variations, handmade and procedural levels."""
@@ -101,6 +102,7 @@ def test_early_stopped_queue_equals_full_length_rollouts():
     assert 0 < reference.mean() < 1
 
 
+@pytest.mark.slow
 def test_no_early_stop_plays_every_failure_to_the_time_limit():
     arrays = stack([template(), *sample_levels("random", 2, 3)])
     settings = RP.QueueSettings(rollouts=16, lanes_per_device=64, early_stop=False)
@@ -142,6 +144,7 @@ def test_mixed_pool_counts_match_construction():
     assert counts[2] == full_length_solved(stack([template()]), SMALL.rollouts, 0, level_ids=np.array([2])).sum()
 
 
+@pytest.mark.slow
 def test_outcomes_do_not_depend_on_lanes_devices_or_job_order():
     levels = stack([template(), *sample_levels("random", 3, 5)])
     base = RP.play_random_policy(levels, SMALL)

@@ -58,6 +58,7 @@ def test_summary_figures_by_hand():
     assert np.isnan(result.success_rates[8])
 
 
+@pytest.mark.slow
 def test_counts_equal_full_length_rollouts_and_skip_refused_levels():
     levels = [template(), two_ball_level(), *sample_levels("random", 9, 3)]
     result = SC.random_policy_success(levels, rollouts=ROLLOUTS, seed=5, lanes_per_device=LANES)

@@ -49,8 +49,10 @@ def trajectories(levels, state, params, chunks: int, floor_y=None):
 
 @pytest.mark.parametrize(
     "settings",
-    [{}, {"substeps": 2}, {"contact_slots": 1}, {"contact_slots": 3, "solver_iterations": 5}],
-    ids=["defaults", "substeps2", "slots1", "slots3-iter5"],
+    [pytest.param({}, id="defaults"),
+     *(pytest.param(settings, id=name, marks=pytest.mark.slow)
+       for name, settings in [("substeps2", {"substeps": 2}), ("slots1", {"contact_slots": 1}),
+                              ("slots3-iter5", {"contact_slots": 3, "solver_iterations": 5})])],
 )
 def test_native_follows_the_xla_kernel_over_whole_episodes(settings):
     levels, state = scenes(120)
@@ -118,7 +120,7 @@ def _at_rest(before, after) -> np.ndarray:
     return rest
 
 
-@pytest.mark.parametrize("slots", [1, 2, 3])
+@pytest.mark.parametrize("slots", [1, 2, pytest.param(3, marks=pytest.mark.slow)])
 def test_balls_at_rest_are_finished_in_closed_form_with_the_same_bits(slots):
     """A call of many frames finishes the scenes whose ball is at rest after one frame, and
     regroups the others; one-frame calls step every scene. Both must give the same bits."""
@@ -159,6 +161,7 @@ def _cpu_flags() -> set[str]:
         return set()
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(platform.machine() != "x86_64", reason="x86-64 builds")
 @pytest.mark.parametrize("march", ["x86-64", "haswell"])
 def test_builds_for_narrower_vectors_give_the_same_bits(march, monkeypatch, tmp_path):
@@ -208,6 +211,7 @@ def test_a_missing_compiler_is_a_clear_error(monkeypatch, tmp_path):
     assert list((tmp_path / "kernels").iterdir()) == []  # no half-written library left behind
 
 
+@pytest.mark.slow
 def test_the_library_is_built_once_and_cached(monkeypatch, tmp_path):
     monkeypatch.setenv("VSFL_CACHE_DIR", str(tmp_path))
     path = native.build()
@@ -227,6 +231,7 @@ def _simulate(tmp_path, **env):
                           check=False, capture_output=True, text=True, timeout=300, env={**os.environ, **env})
 
 
+@pytest.mark.slow
 def test_without_a_compiler_the_cli_falls_back_to_xla_with_one_warning(tmp_path):
     out = _simulate(tmp_path, CXX=str(tmp_path / "no-cxx"), VSFL_CACHE_DIR=str(tmp_path / "cache"))
     assert out.returncode == 0, out.stderr

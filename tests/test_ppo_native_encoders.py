@@ -320,6 +320,7 @@ def _python(code: str, **env):
                           env={**os.environ, **env})
 
 
+@pytest.mark.slow
 def test_without_a_compiler_the_networks_fall_back_to_xla_with_one_warning(tmp_path):
     code = ("import jax.numpy as jnp; from vsfl.ppo.config import PPOConfig; from vsfl.ppo import networks; "
             "n = networks.make_networks(PPOConfig()); print(networks.resolve_kernel('auto', (32, 16, 8, 16))); "

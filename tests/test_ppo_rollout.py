@@ -103,6 +103,7 @@ def test_level_scores_by_hand():
     assert float(first.positive_value_loss[0]) == pytest.approx(0.5)
 
 
+@pytest.mark.slow
 def test_rollout_and_score_counts_training_and_scoring_steps_apart():
     rollout_and_score = make_rollout_and_score(CONFIG, TOY, NETWORKS, env=ToyEnv)
     runner = init_runner(CONFIG, NETWORKS, jax.random.PRNGKey(0))
@@ -141,6 +142,7 @@ def test_estimate_success_pads_chunks_and_counts_scoring_steps():
     assert int(runner.score_steps) == 5 * 100 and int(runner.train_steps) == 0
 
 
+@pytest.mark.slow
 def test_train_is_vmappable_over_seeds():
     train = make_train(CONFIG, level_source=constant_level_source(SOLVABLE), env_params=TOY, env=ToyEnv)
     keys = jax.random.split(jax.random.PRNGKey(5), 2)
@@ -154,7 +156,7 @@ def test_train_is_vmappable_over_seeds():
     assert not np.allclose(np.asarray(jax.tree.leaves(states.runner.params)[0][1]), np.asarray(leaf_vmapped))
 
 
-@pytest.mark.parametrize("with_level_source", [False, True])
+@pytest.mark.parametrize("with_level_source", [False, pytest.param(True, marks=pytest.mark.slow)])
 def test_reusing_the_first_reset_changes_no_trajectory(with_level_source):
     """The real env declares RESET_IGNORES_KEY and max_truncations, so `make_play` reuses each
     env's first reset at every restart and values the final observations of truncated episodes
