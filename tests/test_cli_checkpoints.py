@@ -28,6 +28,9 @@ from vsfl.ppo.networks import make_networks
 from vsfl.ppo.runner import init_runner
 from vsfl.ppo.train import TrainState
 
+# Every test here starts vsfl subprocesses (most of them train): all of it is the slow tier.
+pytestmark = pytest.mark.slow
+
 VSFL = [sys.executable, "-m", "vsfl.cli"]
 CONFIG = get_preset("tiny").ppo_config()
 FALLS = Level(blocks=(((100.0, 500.0), (200.0, 500.0)),), balls=((400.0, 100.0, 10.0),), eli=(0, 0), dynamic=(0, 1))

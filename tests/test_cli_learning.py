@@ -25,6 +25,9 @@ from PIL import Image
 from vsfl.curriculum.registry import METHODS, POOL_METHODS
 from vsfl.game.level import Level
 
+# Every test here starts vsfl subprocesses (most of them train): all of it is the slow tier.
+pytestmark = pytest.mark.slow
+
 VSFL = [sys.executable, "-m", "vsfl.cli"]
 TINY_STEPS = 8 * 32 * 4  # the tiny preset's budget: 4 training iterations of 8 envs x 32 steps
 FALLS = Level(blocks=(((100.0, 500.0), (200.0, 500.0)),), balls=((400.0, 100.0, 10.0),), eli=(0, 0), dynamic=(0, 1))

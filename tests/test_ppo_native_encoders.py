@@ -249,6 +249,7 @@ TILE_TESTS = ("features_match or weight_gradients_match or tower_forward_matches
     ("haswell", "AVX2", {"avx2", "fma"}),
     ("skylake-avx512", "AVX-512", {"avx512f", "avx512bw", "avx512dq", "avx512vl"}),
 ])
+@pytest.mark.slow
 def test_builds_for_every_vector_width_compute_the_same_functions(march, instruction_set, needs, tmp_path):
     """The register tiles take their shapes from the target's registers (towers.cc): the kernel
     built for SSE2, AVX2 and AVX-512 (where this CPU runs it) passes the XLA comparisons, and
@@ -257,10 +258,10 @@ def test_builds_for_every_vector_width_compute_the_same_functions(march, instruc
         pytest.skip(f"this CPU cannot run a {instruction_set} build")
     env = {**os.environ, native_build.MARCH_ENV: march, "VSFL_CACHE_DIR": str(tmp_path)}
     report = subprocess.run([sys.executable, "-c", "from vsfl.ppo import native; print(native.instruction_set())"],
-                            env=env, capture_output=True, text=True, timeout=600)
+                            env=env, capture_output=True, text=True, timeout=600, check=False)
     assert report.stdout.strip() == instruction_set, report.stderr[-2000:]
     tests = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", __file__, "-k", TILE_TESTS],
-                           env=env, capture_output=True, text=True, timeout=900)
+                           env=env, capture_output=True, text=True, timeout=900, check=False)
     assert tests.returncode == 0, tests.stdout[-3000:]
     summary = tests.stdout.strip().splitlines()[-1]
     assert re.fullmatch(r"\d+ passed, \d+ deselected in .*", summary), summary  # none skipped or failed
@@ -319,6 +320,7 @@ def _python(code: str, **env):
                           env={**os.environ, **env})
 
 
+@pytest.mark.slow
 def test_without_a_compiler_the_networks_fall_back_to_xla_with_one_warning(tmp_path):
     code = ("import jax.numpy as jnp; from vsfl.ppo.config import PPOConfig; from vsfl.ppo import networks; "
             "n = networks.make_networks(PPOConfig()); print(networks.resolve_kernel('auto', (32, 16, 8, 16))); "
