@@ -17,9 +17,9 @@ import math
 
 import numpy as np
 import pytest
-
 from cli_inprocess import run
 from fuzz_levels import random_level, random_plan, starts_clear
+
 from vsfl import constants as C
 from vsfl.game.builtin import template
 from vsfl.game.plans import simulate_plan_pymunk, simulate_plans_jax
@@ -150,11 +150,12 @@ def _level_input(rng: np.random.Generator) -> tuple[bytes, object]:
 
 
 def _plan_input(rng: np.random.Generator, config) -> str:
-    try:
-        from vsfl.game.level import Level
+    from vsfl.errors import UserError
+    from vsfl.game.level import Level
 
+    try:
         plan = random_plan(rng, Level.from_dict(config))
-    except Exception:
+    except (UserError, ValueError, TypeError, KeyError, IndexError, AttributeError):  # a garbled config
         plan = [[float(rng.uniform(-1, 16)), int(rng.integers(-1, 12))] for _ in range(int(rng.integers(0, 4)))]
     raw: dict = {}
     for _ in range(int(rng.choice([0, 0, 1, 2]))):

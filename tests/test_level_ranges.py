@@ -10,8 +10,8 @@ import json
 from pathlib import Path
 
 import pytest
-
 from cli_inprocess import run
+
 from vsfl.game.builtin import template
 from vsfl.game.level import (
     MAX_BALL_RADIUS,
@@ -160,7 +160,7 @@ def test_every_shipped_suite_and_pool_still_loads():
 
 
 def test_solve_reports_only_plans_pymunk_confirms(tmp_path, monkeypatch):
-    import vsfl.experiments.solve as solve
+    from vsfl.experiments import solve
 
     path = tmp_path / "hole_hard.json"
     template().save(path)
