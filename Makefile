@@ -47,8 +47,14 @@ test: install-test
 	$(BIN)/python -m pytest
 
 # The fast tier for development: every test but those marked slow (training runs, resumes, the
-# embedded model's server, kernel builds for other CPUs). `make test` runs them all.
+# embedded model's server, kernel builds for other CPUs). `make test` runs them all. Most of a
+# fast test's time is XLA compiling, so this tier keeps JAX's persistent compilation cache (keyed
+# by the program, the flags and the jax version; at most 1 GiB, least recently used dropped):
+# a rerun compiles only what changed, about twice as fast on 2 cores. `make test` and CI use none.
+TEST_FAST_JAX_CACHE ?= $(or $(VSFL_CACHE_DIR),$(HOME)/.cache/vsfl)/jax-test-fast
 test-fast: install-test
+	JAX_COMPILATION_CACHE_DIR=$(TEST_FAST_JAX_CACHE) JAX_COMPILATION_CACHE_MAX_SIZE=1073741824 \
+	JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=0 \
 	$(BIN)/python -m pytest -m "not slow"
 
 # ruff (pinned in the test extra; rules in pyproject.toml) over the code, the tests and the benchmarks.

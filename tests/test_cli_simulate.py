@@ -53,13 +53,16 @@ def test_simulate_plans_file_keeps_order_and_nulls_after_solving(level_file, tmp
         ("[[0.5]]", "expected [time_s, block_index]"),
         ("[[0.5, 1]", "--plan: json: Expecting ',' delimiter at line 1 column 10"),
         ('{"a": 1}', "expected a list"),
-        # numbers a float cannot hold and nesting past the limit: refused by the one reader
-        ("[[0.5, " + "9" * 400 + "]]", "--plan: [0][1]: number out of range"),
-        ("[[" + "1" * 5000 + ", 1]]", "--plan: [0][0]: number out of range"),
-        ("[[1e400, 1]]", "--plan: [0][0]: number out of range"),
-        ("[[NaN, 1]]", "--plan: [0][0]: NaN is not a finite number"),
-        ("[[0.5, Infinity]]", "--plan: [0][1]: Infinity is not a finite number"),
-        ("[" * 100_000, "--plan: json: nested deeper than 64"),  # (an argument holds at most 128 KiB)
+        # numbers a float cannot hold and nesting past the limit: refused by the one reader (each
+        # case is tested in process by tests/test_jsonfile.py; here in the slow tier)
+        *(pytest.param(plan, message, marks=pytest.mark.slow) for plan, message in [
+            ("[[0.5, " + "9" * 400 + "]]", "--plan: [0][1]: number out of range"),
+            ("[[" + "1" * 5000 + ", 1]]", "--plan: [0][0]: number out of range"),
+            ("[[1e400, 1]]", "--plan: [0][0]: number out of range"),
+            ("[[NaN, 1]]", "--plan: [0][0]: NaN is not a finite number"),
+            ("[[0.5, Infinity]]", "--plan: [0][1]: Infinity is not a finite number"),
+            ("[" * 100_000, "--plan: json: nested deeper than 64"),  # (an argument holds at most 128 KiB)
+        ]),
     ],
 )
 def test_simulate_rejects_bad_plans_with_one_line(level_file, plan, message):
@@ -118,7 +121,9 @@ BAD_LEVELS = {
 
 
 @pytest.mark.parametrize("command", ["simulate", "solve"])
-@pytest.mark.parametrize("name", sorted(BAD_LEVELS))
+# one bad file in the fast tier; the others, one subprocess start each, in the slow tier
+@pytest.mark.parametrize("name", [name if name == "deep" else pytest.param(name, marks=pytest.mark.slow)
+                                  for name in sorted(BAD_LEVELS)])
 def test_simulate_and_solve_read_level_files_like_validate(tmp_path, command, name):
     content, needle = BAD_LEVELS[name]
     path = tmp_path / f"{name}.json"
@@ -143,12 +148,11 @@ def test_simulate_accepts_a_utf8_bom_in_level_and_plans_files(tmp_path):
 @pytest.mark.parametrize(
     "content, needle",
     [
-        (json.dumps([[[0.5, 1]]]).encode("utf-16"), "file: UTF-16 text"),
-        (b"[[[0.5, 1]]" + b"[" * 100_000, "json: nested deeper than 64"),
-        (b"[[[0.5, 1e999]]]", "[0][0][1]: number out of range"),
-        (b"\xff[]", "file: not UTF-8 text (byte 0)"),
+        pytest.param(json.dumps([[[0.5, 1]]]).encode("utf-16"), "file: UTF-16 text", id="utf16"),
+        pytest.param(b"[[[0.5, 1]]" + b"[" * 100_000, "json: nested deeper than 64", id="deep", marks=pytest.mark.slow),
+        pytest.param(b"[[[0.5, 1e999]]]", "[0][0][1]: number out of range", id="huge_float", marks=pytest.mark.slow),
+        pytest.param(b"\xff[]", "file: not UTF-8 text (byte 0)", id="latin1", marks=pytest.mark.slow),
     ],
-    ids=["utf16", "deep", "huge_float", "latin1"],
 )
 def test_simulate_bad_plans_file_is_one_line(level_file, tmp_path, content, needle):
     plans = tmp_path / "plans.json"

@@ -71,6 +71,7 @@ def test_counts_equal_full_length_rollouts_and_skip_refused_levels():
     assert result.summary()["levels_played"] == 4
 
 
+@pytest.mark.slow
 def test_actions_keyed_by_pool_position_not_by_what_was_skipped():
     """A level's counts do not change when a refused level before it is dropped from the pool,
     provided it keeps its index: here the same level at index 2 in both pools."""

@@ -77,7 +77,7 @@ def test_features_match_the_xla_encoders(relu):
     assert float(jnp.max(jnp.abs(features[:2, :32]))) == 0.0
 
 
-@pytest.mark.parametrize("relu", [False, True])
+@pytest.mark.parametrize("relu", [pytest.param(False, marks=pytest.mark.slow), True])
 def test_weight_gradients_match_the_xla_encoders(relu):
     weights, obs = random_weights(3), random_observations(700, 4)  # 700: a partial last chunk
     cotangent = jnp.asarray(np.random.default_rng(5).normal(size=(700, native.FEATURES)).astype(np.float32))
@@ -192,6 +192,7 @@ def test_gradients_are_deterministic():
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_towers_on_both_kernels_agree_in_value_and_gradient():
     config = PPOConfig()
     base = nw.make_networks(config)

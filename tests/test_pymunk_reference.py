@@ -11,7 +11,7 @@ from iphyre.games import GAMES, PARAS
 from vsfl.physics.pymunk_backend import PymunkGame
 
 
-@pytest.mark.parametrize("fps", [60, 10])
+@pytest.mark.parametrize("fps", [pytest.param(60, marks=pytest.mark.slow), 10])
 def test_same_trajectories_as_iphyre_on_all_40_games(fps):
     assert len(GAMES) == 40
     for name in GAMES:

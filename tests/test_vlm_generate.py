@@ -188,6 +188,7 @@ def _cli(*args: str, **kwargs) -> subprocess.Popen:
                             stderr=subprocess.PIPE, text=True, **kwargs)  # fmt: skip
 
 
+@pytest.mark.slow
 def test_killed_cli_run_resumes_with_nothing_lost_or_duplicated(tmp_path):
     pool = tmp_path / "pool.jsonl"
     log = default_log_path(pool)
@@ -329,6 +330,7 @@ def test_a_second_writer_of_a_pool_or_log_is_refused_naming_the_first_ones_pid(t
         assert writer.accepted == 0
 
 
+@pytest.mark.slow
 def test_two_generate_runs_on_one_pool_the_second_is_refused(tmp_path):
     pool = tmp_path / "pool.jsonl"
     log = default_log_path(pool)
