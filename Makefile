@@ -49,11 +49,13 @@ test: install-test
 # The fast tier for development: every test but those marked slow (training runs, resumes, the
 # embedded model's server, kernel builds for other CPUs). `make test` runs them all. Most of a
 # fast test's time is XLA compiling, so this tier keeps JAX's persistent compilation cache (keyed
-# by the program, the flags and the jax version; at most 1 GiB, least recently used dropped):
-# a rerun compiles only what changed, about twice as fast on 2 cores. `make test` and CI use none.
+# by the program, the flags and the jax version): a rerun compiles only what changed, about twice
+# as fast on 2 cores. No size limit: with one, jax 0.10.1 rescans the folder on every write, which made a
+# cold run 50% slower; the folder (about 50 MB per version of the code) can be deleted any time.
+# `make test` and CI use no cache.
 TEST_FAST_JAX_CACHE ?= $(or $(VSFL_CACHE_DIR),$(HOME)/.cache/vsfl)/jax-test-fast
 test-fast: install-test
-	JAX_COMPILATION_CACHE_DIR=$(TEST_FAST_JAX_CACHE) JAX_COMPILATION_CACHE_MAX_SIZE=1073741824 \
+	JAX_COMPILATION_CACHE_DIR=$(TEST_FAST_JAX_CACHE) \
 	JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES=0 \
 	$(BIN)/python -m pytest -m "not slow"
 
