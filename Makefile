@@ -50,9 +50,9 @@ test: install-test
 # embedded model's server, kernel builds for other CPUs). `make test` runs them all. Most of a
 # fast test's time is XLA compiling, so this tier keeps JAX's persistent compilation cache (keyed
 # by the program, the flags and the jax version): a rerun compiles only what changed, about twice
-# as fast on 2 cores. No size limit: with one, jax 0.10.1 rescans the folder on every write, which made a
-# cold run 50% slower; the folder (about 50 MB per version of the code) can be deleted any time.
-# `make test` and CI use no cache.
+# as fast on 2 cores. No size limit: with one, jax 0.10.1 rescans the folder on every write, which
+# made a first run 50% slower; the folder (about 50 MB per version of the code) can be deleted at
+# any time. `make test` and CI use no cache.
 TEST_FAST_JAX_CACHE ?= $(or $(VSFL_CACHE_DIR),$(HOME)/.cache/vsfl)/jax-test-fast
 test-fast: install-test
 	JAX_COMPILATION_CACHE_DIR=$(TEST_FAST_JAX_CACHE) \
