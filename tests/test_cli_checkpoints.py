@@ -13,13 +13,12 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import pytest
+from cli_subprocess import run_all
 
 from vsfl.experiments.presets import get_preset
 from vsfl.game.level import Level
@@ -31,7 +30,6 @@ from vsfl.ppo.train import TrainState
 # Every test here starts vsfl subprocesses (most of them train): all of it is the slow tier.
 pytestmark = pytest.mark.slow
 
-VSFL = [sys.executable, "-m", "vsfl.cli"]
 CONFIG = get_preset("tiny").ppo_config()
 FALLS = Level(blocks=(((100.0, 500.0), (200.0, 500.0)),), balls=((400.0, 100.0, 10.0),), eli=(0, 0), dynamic=(0, 1))
 STEPS = 8 * 32 * 6  # 6 tiny iterations: 3 chunks of 2, checkpoints 2, 4 and 6
@@ -46,20 +44,6 @@ def env(tmp_path_factory):
                 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
 
 
-def run_all(env, commands: list[list], parallel: int = 2) -> list[subprocess.CompletedProcess]:
-    """Run commands `parallel` at a time; results in order."""
-    results: list[subprocess.CompletedProcess | None] = [None] * len(commands)
-    pending = list(enumerate(commands))
-    running: list[tuple[int, subprocess.Popen]] = []
-    while pending or running:
-        while pending and len(running) < parallel:
-            i, args = pending.pop(0)
-            running.append((i, subprocess.Popen([*VSFL, *map(str, args)], stdout=subprocess.PIPE,
-                                                stderr=subprocess.PIPE, text=True, env=env)))
-        i, process = running.pop(0)
-        out, err = process.communicate(timeout=900)
-        results[i] = subprocess.CompletedProcess(process.args, process.returncode, out, err)
-    return results  # type: ignore[return-value]
 
 
 def one_error_line(result, alone: bool = True) -> str:

@@ -14,12 +14,11 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_subprocess import run, run_all
 from PIL import Image
 
 from vsfl.curriculum.registry import METHODS, POOL_METHODS
@@ -28,7 +27,6 @@ from vsfl.game.level import Level
 # Every test here starts vsfl subprocesses (most of them train): all of it is the slow tier.
 pytestmark = pytest.mark.slow
 
-VSFL = [sys.executable, "-m", "vsfl.cli"]
 TINY_STEPS = 8 * 32 * 4  # the tiny preset's budget: 4 training iterations of 8 envs x 32 steps
 FALLS = Level(blocks=(((100.0, 500.0), (200.0, 500.0)),), balls=((400.0, 100.0, 10.0),), eli=(0, 0), dynamic=(0, 1))
 STUCK = Level(blocks=(((100.0, 500.0), (500.0, 500.0)),), balls=((300.0, 480.0, 10.0),), eli=(0, 0), dynamic=(0, 1))
@@ -43,25 +41,6 @@ def env(tmp_path_factory):
                 JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES="0")
 
 
-def run(env, *args, timeout=600) -> subprocess.CompletedProcess:
-    return subprocess.run([*VSFL, *map(str, args)],
-                          check=False, capture_output=True, text=True, env=env, timeout=timeout)
-
-
-def run_all(env, commands: list[list], parallel: int = 2) -> list[subprocess.CompletedProcess]:
-    """Run commands `parallel` at a time; results in order."""
-    results: list[subprocess.CompletedProcess | None] = [None] * len(commands)
-    pending = list(enumerate(commands))
-    running: list[tuple[int, subprocess.Popen]] = []
-    while pending or running:
-        while pending and len(running) < parallel:
-            i, args = pending.pop(0)
-            running.append((i, subprocess.Popen([*VSFL, *map(str, args)], stdout=subprocess.PIPE,
-                                                stderr=subprocess.PIPE, text=True, env=env)))
-        i, process = running.pop(0)
-        out, err = process.communicate(timeout=900)
-        results[i] = subprocess.CompletedProcess(process.args, process.returncode, out, err)
-    return results  # type: ignore[return-value]
 
 
 def lines(path: Path) -> list[dict]:

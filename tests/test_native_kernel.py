@@ -153,21 +153,13 @@ def test_balls_at_rest_are_finished_in_closed_form_with_the_same_bits(slots):
     assert rest_at_start > 0.2 * 40 * n  # the closed form was exercised, many times
 
 
-def _cpu_flags() -> set[str]:
-    try:
-        with open("/proc/cpuinfo") as info:
-            return set(next((line for line in info if line.startswith("flags")), "").split())
-    except OSError:
-        return set()
-
-
 @pytest.mark.slow
 @pytest.mark.skipif(platform.machine() != "x86_64", reason="x86-64 builds")
 @pytest.mark.parametrize("march", ["x86-64", "haswell"])
 def test_builds_for_narrower_vectors_give_the_same_bits(march, monkeypatch, tmp_path):
     """The kernel built for SSE2 (4-float vectors) or AVX2 (8) runs its portable code paths
     (no AVX-512 gathers or mask tests) and must give the bits of the build for this CPU."""
-    if march == "haswell" and not {"avx2", "fma", "bmi2"} <= _cpu_flags():
+    if march == "haswell" and not {"avx2", "fma", "bmi2"} <= native_build.cpu_flags():
         pytest.skip("this CPU cannot run an AVX2 build")
     monkeypatch.setenv("VSFL_CACHE_DIR", str(tmp_path))
     flags = tuple(f"-march={march}" if flag == "-march=native" else flag for flag in native.COMPILE_FLAGS)

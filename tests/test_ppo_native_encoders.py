@@ -230,14 +230,6 @@ def test_a_missing_compiler_is_a_clear_error(monkeypatch, tmp_path):
     assert not list(tmp_path.rglob("*.so"))  # nothing half-written
 
 
-def _cpu_flags() -> set[str]:
-    try:
-        with open("/proc/cpuinfo") as info:
-            return set(next((line for line in info if line.startswith("flags")), "").split())
-    except OSError:
-        return set()
-
-
 # The tests that exercise every register tile of the kernel against XLA (forward, weight
 # gradients, inference, dense gradients, tanh-layer backward).
 TILE_TESTS = ("features_match or weight_gradients_match or tower_forward_matches or dense_grads_equal "
@@ -255,7 +247,7 @@ def test_builds_for_every_vector_width_compute_the_same_functions(march, instruc
     """The register tiles take their shapes from the target's registers (towers.cc): the kernel
     built for SSE2, AVX2 and AVX-512 (where this CPU runs it) passes the XLA comparisons, and
     reports the instruction set it was built for."""
-    if not needs <= _cpu_flags():
+    if not needs <= native_build.cpu_flags():
         pytest.skip(f"this CPU cannot run a {instruction_set} build")
     env = {**os.environ, native_build.MARCH_ENV: march, "VSFL_CACHE_DIR": str(tmp_path)}
     report = subprocess.run([sys.executable, "-c", "from vsfl.ppo import native; print(native.instruction_set())"],

@@ -53,17 +53,24 @@ def compiler() -> str | None:
     return None
 
 
-def cpu_signature() -> str:
-    """What -march=native depends on: the machine and the CPU's feature flags."""
-    flags = ""
+def _cpu_flags_line() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith(("flags", "Features")):
-                flags = line
-                break
+                return line
     except OSError:
         pass
-    return f"{platform.machine()}|{platform.processor()}|{flags}"
+    return ""
+
+
+def cpu_flags() -> set[str]:
+    """The CPU's feature flags (from /proc/cpuinfo; empty where it is not readable)."""
+    return set(_cpu_flags_line().partition(":")[2].split())
+
+
+def cpu_signature() -> str:
+    """What -march=native depends on: the machine and the CPU's feature flags."""
+    return f"{platform.machine()}|{platform.processor()}|{_cpu_flags_line()}"
 
 
 def cpu_model() -> str:
