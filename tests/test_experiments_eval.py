@@ -91,8 +91,11 @@ def test_a_snapshot_reads_back_the_same_levels(tmp_path):
 def test_outcomes_that_do_not_depend_on_the_policy(folder, params):
     networks, lane_params = params
     levels = load_level_set(str(folder))
-    evaluator = ev.Evaluator(networks, CONFIG.env_params(), [levels], episodes=5, chunk_size=4)
+    # sharded over every host device (an accelerator's default; a CPU defaults to one device)
+    evaluator = ev.Evaluator(networks, CONFIG.env_params(), [levels], episodes=5, chunk_size=4,
+                             devices=jax.local_device_count())
     assert evaluator.num_pairs == 10 and evaluator.devices == jax.local_device_count()
+    assert ev.Evaluator(networks, CONFIG.env_params(), [levels], episodes=5).devices == 1  # the CPU default
     success = evaluator(lane_params, jax.random.PRNGKey(0))
     np.testing.assert_array_equal(success[levels.name], [[1.0, 0.0]] * 3)
     # one level per lane (single-task fine-tuning): lane i plays only its own level

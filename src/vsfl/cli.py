@@ -58,11 +58,12 @@ def _command_of(argv: list[str]) -> tuple[str | None, str | None]:
 
 def main() -> None:
     """Entry point: run the app, turning user errors into one line and exit code 2."""
-    from vsfl._jax_setup import allow_concurrent_scheduler
+    from vsfl._jax_setup import allow_concurrent_scheduler, enable_compilation_cache
 
     command, sub = _command_of(sys.argv[1:])
     if command in SIMULATION_ONLY_COMMANDS or (command == "bench" and sub in SIMULATION_ONLY_BENCHES):
         allow_concurrent_scheduler()
+    enable_compilation_cache()
     from vsfl.errors import UserError
     from vsfl.game.level import InvalidLevel, LevelFormatError
 

@@ -64,6 +64,11 @@ def _headroom_rows(plots_dir: Path) -> dict[str, dict | None]:
     return json.loads((plots_dir / "summary.json").read_text()).get("headroom", {})
 
 
+DEMO_EVAL_EVERY = 10
+"""Iterations between the demo's zero-shot evaluations at the cpu preset (its own 50 would give
+a 200k-step demo two points on its curves)."""
+
+
 def _learn_template(out: Path, preset: str, steps: int, solvable: bool, quiet: bool, console) -> dict:
     """Stage 2: PPO from scratch on the template; its learning curve against the random policy."""
     from vsfl.experiments import finetune as ft
@@ -195,7 +200,8 @@ def demo(
                 raise UserError(f"{run_dir} holds a {spec.method} run ({spec.preset} preset, {len(spec.seeds)} "
                                 f"seed(s)); remove it or pass the same --preset/--seeds")
         else:
-            spec, pool = train_run.resolve_spec(DEMO_METHOD, preset=preset, steps=steps, seeds=seeds)
+            spec, pool = train_run.resolve_spec(DEMO_METHOD, preset=preset, steps=steps, seeds=seeds,
+                                                eval_every=DEMO_EVAL_EVERY if preset == "cpu" else None)
         console.print(f"{'resuming' if resume else 'training'} {DEMO_METHOD} ({spec.preset} preset) on "
                       f"{spec.pool['path']} ({pool.size} levels): {spec.ppo.total_timesteps:,} training steps "
                       f"x {len(spec.seeds)} seed(s) -> {run_dir}")

@@ -8,7 +8,7 @@ protocol) or its argmax (`greedy`; the game is deterministic, so one greedy epis
 says all and `episodes` is set to 1).
 
 All pairs of all sets go through the batched env at once: the pair axis is cut into one shard
-per JAX device (`jax.pmap`; the CPU cores, see `vsfl._jax_setup`) and, on each device, into
+per JAX device (`jax.pmap` over the accelerators; on a CPU one device, `default_devices`) and, on each device, into
 chunks of at most `chunk_size` envs played one after another (`lax.map`) to bound memory; the
 lanes (seeds) are vmapped. Random draws depend on the key, the pair layout and the number of
 devices, so an evaluation is reproducible on the same machine.
@@ -57,6 +57,15 @@ def _take(levels: LevelArrays, index: np.ndarray) -> LevelArrays:
     return jax.tree.map(lambda x: jnp.asarray(np.asarray(x)[index]), levels)
 
 
+def default_devices() -> int:
+    """Devices an evaluation is sharded over by default: every local accelerator, but one CPU
+    device. On the 2-core machine one jitted program (whose simulator and network kernels use
+    both cores) evaluated the default sets in 2.25 s against 2.62 s pmapped over the two host
+    devices, and its compiled program, unlike the pmapped one, is kept by JAX's persistent
+    compilation cache."""
+    return 1 if jax.default_backend() == "cpu" else jax.local_device_count()
+
+
 class Evaluator:
     """Success rates of every level of `sets` (shared by all lanes) or, with `lane_levels`, of
     one level per lane (single-task fine-tuning: lane i plays only `lane_levels[i]`).
@@ -85,7 +94,7 @@ class Evaluator:
             level_index = np.arange(sum(self.sizes.values()))
         pairs = np.repeat(level_index, self.episodes)  # pair p plays level pairs[p]
         self.num_pairs = len(pairs)
-        self.devices = devices or jax.local_device_count()
+        self.devices = devices or default_devices()
         if self.num_pairs < self.devices:
             self.devices = 1
         per_device = -(-self.num_pairs // self.devices)

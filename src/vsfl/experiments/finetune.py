@@ -33,6 +33,7 @@ from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
 from vsfl.experiments import headroom
 from vsfl.experiments.loop import (
+    CHECKPOINT_EVERY_S,
     RUN_FILE,
     Program,
     check_run_folder,
@@ -307,7 +308,7 @@ def finetune(spec: FinetuneSpec, levels: LevelSet, run_dir: str | Path, *, resum
                 "critic_method": spec.critic_method}
     try:
         return run_loop(program, run_dir, resume=resume, run_info=run_info, on_chunk=on_chunk, progress=progress,
-                        stop_after_chunks=stop_after_chunks, label="finetune", extra_logs=(ev.EVAL_FILE,),
+                        checkpoint_every_s=CHECKPOINT_EVERY_S, stop_after_chunks=stop_after_chunks, label="finetune", extra_logs=(ev.EVAL_FILE,),
                         note=console_note(console), on_resume=lambda step: setattr(hook, "last", step))
     finally:
         if tb_log is not None:

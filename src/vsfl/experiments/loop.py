@@ -35,12 +35,17 @@ import jax.numpy as jnp
 import numpy as np
 
 from vsfl.errors import UserError
+from vsfl.experiments.timing import RunTiming
 from vsfl.ppo import checkpoint
 from vsfl.ppo.config import PPOConfig
 from vsfl.ppo.driver import training_progress
 from vsfl.ppo.train import TrainState
 
 METRICS_FILE = "metrics.jsonl"
+CHECKPOINT_EVERY_S = 30.0
+"""Seconds between the checkpoints of `vsfl train` and `vsfl finetune` (`run_loop`'s
+`checkpoint_every_s`): one orbax save with its manifest takes ~0.3 s on the 2-core machine,
+~9% of a cpu-preset chunk when written after every chunk."""
 RUN_FILE = "run.json"
 COUNTERS = ("train_iterations", "train_steps", "score_steps", "gradient_steps")
 """Runner counters added to every metric line as `charts/<name>`."""
@@ -213,13 +218,18 @@ def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run
              on_chunk: Callable[[TrainState, int, bool], None] | None = None, progress: bool = True,
              stop_after_chunks: int | None = None, label: str = "train",
              extra_logs: Sequence[str] = (), note: Callable[[str], None] | None = None,
-             on_resume: Callable[[int], None] | None = None) -> tuple[TrainState, bool]:
+             on_resume: Callable[[int], None] | None = None,
+             checkpoint_every_s: float = 0.0) -> tuple[TrainState, bool]:
     """Run (or resume) `program` in `run_dir` until every lane has trained `num_iterations`
     iterations. Returns (final state with a lane axis, finished).
 
     on_chunk(state, iterations_run, finished) runs before the first chunk of a fresh run
     (iterations_run 0) and after every chunk, before its checkpoint is written. `stop_after_chunks` stops after that many chunks of
-    this call (a run split in parts; the state is checkpointed). `extra_logs`: other JSONL files
+    this call (a run split in parts; the state is checkpointed). `checkpoint_every_s`: after a
+    chunk, a checkpoint is written when at least that many seconds have passed since the last
+    one (or since the loop started), and always after the last chunk of the call (0: after
+    every chunk); a kill -9 then loses at most that much work, which the resume redoes
+    bit for bit. `extra_logs`: other JSONL files
     of the run folder (eval.jsonl) that a resume truncates to the checkpoint as well.
 
     A resume starts from the newest intact checkpoint (`checkpoint.resume_from`: a damaged newer
@@ -229,6 +239,8 @@ def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run
     stays the last good one."""
     config = program.config
     run_dir = Path(run_dir)
+    timing = RunTiming(run_dir, resume=resume)
+    setup_started = time.perf_counter()
     run_info = {**(run_info or {}), "lanes": program.lanes}
     initial = program.initial_state()
     existing = checkpoint.latest_iteration(run_dir)
@@ -256,14 +268,21 @@ def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run
         for name in (METRICS_FILE, *extra_logs):
             (run_dir / name).write_text("")
         state, done = initial, 0
+        timing.add("setup", time.perf_counter() - setup_started)
+        setup_started = None
         if on_chunk is not None:
-            on_chunk(state, 0, False)
+            with timing.phase("first_evaluation"):
+                on_chunk(state, 0, False)
 
+    if setup_started is not None:
+        timing.add("setup", time.perf_counter() - setup_started)
+    evaluated = not resume  # a fresh run's first hook call (iteration 0) compiled the evaluator
     lanes = len(program.lanes)
     run_chunk = chunk_function(program, lane_devices(lanes))
     budget = config.num_iterations * config.batch_size * lanes
     finished = min(progress_of(state)["train_iterations"]) >= config.num_iterations
     chunks_run = 0
+    last_checkpoint = time.perf_counter()
     with training_progress(progress, label) as bar, open(run_dir / METRICS_FILE, "a") as log:
         counters = progress_of(state)
         trained = sum(counters["train_steps"])
@@ -274,6 +293,8 @@ def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run
             state, metrics = run_chunk(state, jnp.asarray(done, jnp.int32))
             host = jax.device_get(metrics)
             elapsed = time.perf_counter() - started
+            timing.add("chunks" if chunks_run else "first_chunk", elapsed)
+            host_started = time.perf_counter()
             log.writelines(json.dumps(line) + "\n" for line in metric_lines(host, program.lanes, done))
             log.flush()
             problem = non_finite_problem(state, host, before["train_iterations"], program.lanes, done)
@@ -292,11 +313,19 @@ def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run
                        rate=f"{(now_trained - trained) / elapsed:,.0f} steps/s (x{lanes} lanes), "
                             f"{sum(counters['score_steps']):,} scoring")
             trained = now_trained
+            timing.add("host", time.perf_counter() - host_started)
             # The hook's lines come before the checkpoint: a kill in between drops them on resume
             # (they are past the previous checkpoint) and the resumed run writes them again.
             if on_chunk is not None:
-                on_chunk(state, done, finished)
-            checkpoint.save_checkpoint(run_dir, done, state, config,
-                                       {**run_info, "train_steps": counters["train_steps"],
-                                        "score_steps": counters["score_steps"], "finished": finished})
+                with timing.phase("evaluation" if evaluated else "first_evaluation"):
+                    on_chunk(state, done, finished)
+                evaluated = True
+            last_of_call = finished or (stop_after_chunks is not None and chunks_run >= stop_after_chunks)
+            if last_of_call or time.perf_counter() - last_checkpoint >= checkpoint_every_s:
+                with timing.phase("checkpoints"):
+                    checkpoint.save_checkpoint(run_dir, done, state, config,
+                                               {**run_info, "train_steps": counters["train_steps"],
+                                                "score_steps": counters["score_steps"], "finished": finished})
+                last_checkpoint = time.perf_counter()
+            timing.save()
     return state, finished

@@ -39,6 +39,7 @@ from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
 from vsfl.experiments import headroom
 from vsfl.experiments.loop import (
+    CHECKPOINT_EVERY_S,
     RUN_FILE,
     Program,
     check_run_folder,
@@ -253,7 +254,7 @@ def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume
             write_levels(run_dir / POOL_SNAPSHOT, pool)
     try:
         return run_loop(program, run_dir, resume=resume, run_info=_run_info(spec), on_chunk=on_chunk, progress=progress,
-                        stop_after_chunks=stop_after_chunks, extra_logs=(ev.EVAL_FILE,), note=console_note(console),
+                        checkpoint_every_s=CHECKPOINT_EVERY_S, stop_after_chunks=stop_after_chunks, extra_logs=(ev.EVAL_FILE,), note=console_note(console),
                         on_resume=None if hook is None else (lambda step: setattr(hook, "last", step)))
     finally:
         if tb_log is not None:

@@ -89,22 +89,21 @@ def make_env_class():
     return IPhyreOnTheFly
 
 
-def make_baseline(config: PPOConfig, processes: int = 0, threads: int | None = None):
+def make_baseline(config: PPOConfig, processes: int = 0, threads: int | None = None, vec=None):
     """An SB3 PPO with `config`'s hyperparameters on `config.num_envs` on-the-fly envs (in this
-    process, or in `processes` subprocess workers). Returns (model, timers) where timers
-    collects the seconds of each rollout and update phase."""
+    process, or in `processes` subprocess workers), or on the SB3 VecEnv `vec` (e.g.
+    `vsfl.bench.sb3_env.make_vec_env`). Returns (model, timers) where timers collects the
+    seconds of each rollout and update phase."""
     _require()
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
     torch.set_num_threads(threads or os.cpu_count() or 1)
-    env_class = make_env_class()
-    factories = [lambda: env_class(reward_scale=config.reward_scale) for _ in range(config.num_envs)]
-    if processes:
-        vec = SubprocVecEnv(factories, start_method="fork")
-    else:
-        vec = DummyVecEnv(factories)
+    if vec is None:
+        env_class = make_env_class()
+        factories = [lambda: env_class(reward_scale=config.reward_scale) for _ in range(config.num_envs)]
+        vec = SubprocVecEnv(factories, start_method="fork") if processes else DummyVecEnv(factories)
     timers: dict[str, list[float]] = {"rollout_s": [], "update_s": []}
 
     class TimedPPO(PPO):
