@@ -218,3 +218,32 @@ def test_a_non_finite_training_loss_stops_the_run():
     loss[1, 2] = np.inf
     problem = non_finite_problem(state, metrics, [0, 0, 0], PROGRAM.lanes, 0)
     assert problem == "losses/total is inf at iteration 3 of lane {'seed': 1}"
+
+
+def test_checkpoint_cadence_keeps_the_last_chunk_and_a_resume_still_matches(full_run, tmp_path):
+    full_dir, full_state, _, _ = full_run
+    # a cadence longer than the run: only each call's last chunk is checkpointed
+    _, finished = run_loop(PROGRAM, tmp_path, progress=False, stop_after_chunks=2, checkpoint_every_s=1e9)
+    assert not finished and checkpoint.iterations(tmp_path) == [6]
+    state, finished = run_loop(PROGRAM, tmp_path, progress=False, resume=True, checkpoint_every_s=1e9)
+    # no checkpoint between the resumed call's start (6) and its last chunk
+    assert finished and checkpoint.iterations(tmp_path) == [6, checkpoint.latest_iteration(full_dir)]
+    np.testing.assert_array_equal(np.asarray(state.runner.params["w"]), np.asarray(full_state.runner.params["w"]))
+    assert lines_of(tmp_path) == lines_of(full_dir)
+
+
+def test_timing_file_counts_every_phase_and_a_resume_adds_to_it(tmp_path):
+    from vsfl.experiments.timing import read_timing
+
+    run_loop(PROGRAM, tmp_path, progress=False, stop_after_chunks=1, on_chunk=lambda s, it, fin: None)
+    first = read_timing(tmp_path)
+    assert first["counts"]["first_chunk"] == 1 and first["counts"]["chunks"] == 0
+    assert first["counts"]["first_evaluation"] == 1 and first["counts"]["evaluation"] == 1  # iteration 0 and 3
+    assert first["counts"]["checkpoints"] == 1 and first["counts"]["setup"] == 1
+    assert first["total_s"] == pytest.approx(sum(first["seconds"].values()), abs=1e-3)
+    run_loop(PROGRAM, tmp_path, progress=False, resume=True, on_chunk=lambda s, it, fin: None)
+    second = read_timing(tmp_path)
+    chunks = second["counts"]["first_chunk"] + second["counts"]["chunks"]
+    assert second["counts"]["setup"] == 2 and second["counts"]["first_chunk"] == 2  # one per process
+    assert chunks == checkpoint.latest_iteration(tmp_path) // CONFIG.iterations_per_chunk
+    assert second["seconds"]["chunks"] >= first["seconds"]["chunks"]
