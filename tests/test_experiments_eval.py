@@ -145,6 +145,28 @@ def test_curves_interpolate_seeds_onto_a_common_grid_and_skip_nan(tmp_path):
     np.testing.assert_allclose(plots.final_levels(run, "a"), [0.6, 0.6])
     assert plots.final_summary(run, "a")["mean"] == pytest.approx(0.6)
     assert "| dr | train | 60.0 ± 40.0 |" in plots.summary_markdown([run])
+    # the CI table: the seeds' final rows [1, 1] and [0.2, 0.2] -> mean 0.6, steps per seed 100
+    assert plots.ci_markdown([run]).splitlines()[2].startswith("| dr | 60.0 [20.0, 100.0] | 0.00 M |")
+
+
+def test_bootstrap_interval_by_hand():
+    # constant grid: no spread at all
+    ci = plots.bootstrap_ci(np.full((3, 5), 0.4))
+    assert ci["mean"] == pytest.approx(0.4) and ci["low"] == pytest.approx(0.4) and ci["high"] == pytest.approx(0.4)
+    # one seed, two levels 0 and 1: a resample of 2 levels has mean 0, 0.5 or 1 with odds 1:2:1,
+    # so the 95% interval is [0, 1] and the mean 0.5; a NaN level is left out
+    ci = plots.bootstrap_ci(np.array([[0.0, 1.0, np.nan]]))
+    assert (ci["mean"], ci["low"], ci["high"], ci["seeds"], ci["levels"]) == (0.5, 0.0, 1.0, 1, 2)
+    # seeds that differ and levels that agree: only the seed resampling spreads the mean;
+    # 3 seeds {0, 0, 1}: resampled means k/3, k ~ Binomial(3, 1/3) -> 2.5% and 97.5% quantiles 0 and 1
+    ci = plots.bootstrap_ci(np.array([[0.0] * 4, [0.0] * 4, [1.0] * 4]))
+    assert ci["mean"] == pytest.approx(1 / 3) and ci["low"] == 0.0 and ci["high"] == pytest.approx(1.0)
+    # more levels narrow the interval around the same mean
+    rng = np.random.default_rng(1)
+    few, many = rng.random((3, 10)), rng.random((3, 1000))
+    width = lambda c: c["high"] - c["low"]
+    assert width(plots.bootstrap_ci(many)) < width(plots.bootstrap_ci(few))
+    assert plots.bootstrap_ci(np.zeros((0, 0)))["mean"] is None
 
 
 def test_presets_keep_method_ratios_and_budgets_round_to_iterations():

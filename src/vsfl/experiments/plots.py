@@ -14,7 +14,9 @@
   runs from the same sources without one.
 * `finetune_single.png` (Figure 5.6): single-task fine-tuning, one panel per level, one line per
   run (mean over seeds).
-* `summary.md` / `summary.json`: the final success per set and run (mean +- s.e. over seeds).
+* `summary.md` / `summary.json`: the final success per set and run (mean +- s.e. over seeds);
+  summary.md adds, for training runs, the mean with its 95% two-way bootstrap interval over
+  seeds and levels (`bootstrap_ci`), the steps per seed and the run's wall time.
 
 Every panel and table shows each set's headroom (`vsfl.experiments.headroom`): the random
 policy's success rate (dashed line; box plots: dashed line at its mean) and the share of levels
@@ -160,8 +162,9 @@ def mean_and_se(curves: list[tuple[np.ndarray, np.ndarray]]) -> tuple[np.ndarray
     return grid, mean, se
 
 
-def final_levels(run: RunData, set_name: str) -> np.ndarray:
-    """Per-level success at each lane's last evaluation, averaged over lanes (NaN skipped)."""
+def final_level_rows(run: RunData, set_name: str) -> np.ndarray:
+    """Per-level success at each lane's last evaluation: f64 [lanes, levels] (NaN where null;
+    [0, 0] when the set was never evaluated)."""
     key = f"eval/{set_name}/levels"
     last: dict[tuple, dict] = {}
     for line in run.evals:
@@ -170,9 +173,38 @@ def final_levels(run: RunData, set_name: str) -> np.ndarray:
             if lane not in last or line["iteration"] >= last[lane]["iteration"]:
                 last[lane] = line
     if not last:
-        return np.zeros(0)
-    rows = np.array([[np.nan if v is None else v for v in line[key]] for line in last.values()], dtype=float)
-    return np.nanmean(rows, axis=0)
+        return np.zeros((0, 0))
+    return np.array([[np.nan if v is None else v for v in line[key]] for line in last.values()], dtype=float)
+
+
+def final_levels(run: RunData, set_name: str) -> np.ndarray:
+    """Per-level success at each lane's last evaluation, averaged over lanes (NaN skipped)."""
+    rows = final_level_rows(run, set_name)
+    return np.nanmean(rows, axis=0) if rows.size else np.zeros(0)
+
+
+BOOTSTRAP_DRAWS = 10_000
+
+
+def bootstrap_ci(rows: np.ndarray, draws: int = BOOTSTRAP_DRAWS, level: float = 0.95, seed: int = 0) -> dict:
+    """Mean success of `rows` ([seeds, levels]) and its `level` confidence interval by a
+    two-way bootstrap: each draw resamples the seeds and, independently, the levels, with
+    replacement, and takes the mean of the resampled grid; the interval is the draws'
+    (1 - level) / 2 and (1 + level) / 2 quantiles. Levels with a NaN are left out. With one
+    seed only the levels are resampled. Returns {"mean", "low", "high", "seeds", "levels"}."""
+    rows = np.asarray(rows, dtype=float)
+    if rows.ndim != 2 or rows.size == 0:
+        return {"mean": None, "low": None, "high": None, "seeds": 0, "levels": 0}
+    rows = rows[:, ~np.isnan(rows).any(axis=0)]
+    seeds, levels = rows.shape
+    if levels == 0:
+        return {"mean": None, "low": None, "high": None, "seeds": seeds, "levels": 0}
+    rng = np.random.default_rng(seed)
+    seed_counts = rng.multinomial(seeds, np.full(seeds, 1.0 / seeds), size=draws).astype(float)
+    level_counts = rng.multinomial(levels, np.full(levels, 1.0 / levels), size=draws).astype(float)
+    means = np.einsum("bs,sl,bl->b", seed_counts, rows, level_counts) / (seeds * levels)
+    low, high = np.quantile(means, [(1 - level) / 2, (1 + level) / 2])
+    return {"mean": float(rows.mean()), "low": float(low), "high": float(high), "seeds": seeds, "levels": levels}
 
 
 def final_summary(run: RunData, set_name: str) -> dict:
@@ -414,6 +446,38 @@ def summary_markdown(runs: list[RunData]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def run_wall_seconds(run: RunData) -> float | None:
+    """The run's recorded wall time (timing.json's total over every process), or None."""
+    from vsfl.experiments.timing import read_timing
+
+    timing = read_timing(run.path)
+    return None if timing is None else float(timing.get("total_s", 0.0))
+
+
+def ci_markdown(runs: list[RunData]) -> str:
+    """A markdown table of final success per set with its 95% bootstrap CI over seeds and
+    levels (`bootstrap_ci`, %), the training steps per seed and the wall time of each run,
+    then the "random policy" and "solvable (>=)" rows."""
+    names, _ = summary_rows(runs)
+    reference = headroom_rows(runs)
+    lines = ["| run | " + " | ".join(names) + " | steps/seed | wall |", "|---|" + "---:|" * (len(names) + 2)]
+    for run in runs:
+        cells = []
+        for name in names:
+            ci = bootstrap_ci(final_level_rows(run, name))
+            cells.append("" if ci["mean"] is None else
+                         f"{100 * ci['mean']:.1f} [{100 * ci['low']:.1f}, {100 * ci['high']:.1f}]")
+        steps = final_summary(run, names[0])["train_steps"] if names else None
+        wall = run_wall_seconds(run)
+        cells.append("" if steps is None else f"{steps / 1e6:.2f} M")
+        cells.append("" if wall is None else f"{wall / 60:.0f} min")
+        lines.append(f"| {run.label} | " + " | ".join(cells) + " |")
+    for label, key in ((RANDOM_LABEL, "random_policy"), (SOLVABLE_LABEL, "solvable")):
+        cells = ["n/a" if reference[n] is None else f"{100 * reference[n][key]:.1f}" for n in names]
+        lines.append(f"| {label} | " + " | ".join(cells) + " | | |")
+    return "\n".join(lines) + "\n"
+
+
 def make_plots(paths: Sequence[str | Path], out_dir: str | Path, labels: Sequence[str] | None = None) -> list[Path]:
     """Every figure the runs allow (see the module docstring) in `out_dir`. Returns the files."""
     if not paths:
@@ -439,7 +503,11 @@ def make_plots(paths: Sequence[str | Path], out_dir: str | Path, labels: Sequenc
                                                "fine-tuning with a swapped critic"))
     if single:
         written.append(plot_finetune_single(single, out / "finetune_single.png"))
-    (out / "summary.md").write_text(summary_markdown(runs))
+    summary = summary_markdown(runs)
+    if train:
+        summary += ("\nFinal success, mean and 95% bootstrap interval over seeds and levels "
+                    f"({BOOTSTRAP_DRAWS:,} draws), %:\n\n" + ci_markdown(train))
+    (out / "summary.md").write_text(summary)
     names, rows = summary_rows(runs)
     (out / "summary.json").write_text(json.dumps({"sets": names, "runs": rows, "headroom": headroom_rows(runs)},
                                                  indent=1) + "\n")
