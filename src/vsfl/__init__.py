@@ -1,7 +1,11 @@
-"""vsfl: grounded environment curricula for physics-based control (V-SFL)."""
+"""vsfl: grounded environment curricula for physics-based control (V-SFL).
 
-from vsfl._jax_setup import configure_cpu_devices
+Importing vsfl configures nothing. Call `vsfl.configure_xla()` before the first JAX computation
+to get the XLA:CPU set-up the command line uses (every core a JAX device; see `vsfl._jax_setup`).
+"""
 
-configure_cpu_devices()
+from vsfl._jax_setup import configure_xla
 
 __version__ = "0.1.0"
+
+__all__ = ["__version__", "configure_xla"]

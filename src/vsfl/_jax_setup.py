@@ -1,4 +1,7 @@
-"""XLA:CPU settings vsfl needs, applied before JAX starts its backend.
+"""XLA:CPU settings vsfl needs, applied before JAX starts its backend by `configure_xla()`:
+the command line calls it first thing (`vsfl.cli.main`); a library user calls
+`vsfl.configure_xla()` before the first JAX computation to get the same set-up (importing vsfl
+changes nothing).
 
 1. Expose every CPU core to JAX as its own device. XLA:CPU runs one program on about one core;
    several host devices, each running a shard of a batch under `jax.pmap`, use them all
@@ -16,7 +19,7 @@
 
 Both only take effect if JAX has not yet initialised its backend.
 
-3. `enable_compilation_cache()` (called by the command line before any command runs) keeps
+3. `enable_compilation_cache()` (`configure_xla(compilation_cache=True)`, as the command line does) keeps
    JAX's persistent compilation cache in `$VSFL_CACHE_DIR/jax` (else `~/.cache/vsfl/jax`), so
    a rerun of the same run compiles almost nothing: a cpu-preset training run's start-up fell
    from ~23 s to ~8 s on the 2-core machine. `VSFL_JAX_CACHE=off` turns it off (the tests do);
@@ -30,6 +33,17 @@ import os
 _DEVICES_FLAG = "--xla_force_host_platform_device_count"
 _SCHEDULER_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler"
 _user_chose_scheduler = _SCHEDULER_FLAG in os.environ.get("XLA_FLAGS", "")
+
+
+def configure_xla(*, simulation_only: bool = False, compilation_cache: bool = False) -> None:
+    """Apply items 1 and 2 of the module docstring (and 3 with `compilation_cache`);
+    `simulation_only` re-enables the concurrent scheduler for a process that never trains.
+    Idempotent; without effect once JAX has started its backend."""
+    configure_cpu_devices()
+    if simulation_only:
+        allow_concurrent_scheduler()
+    if compilation_cache:
+        enable_compilation_cache()
 
 
 def configure_cpu_devices() -> None:

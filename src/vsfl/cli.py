@@ -46,11 +46,6 @@ def _register_commands() -> None:
 _register_commands()
 
 
-SIMULATION_ONLY_COMMANDS = {"simulate", "solve", "validate", "render", "suites", "ground", "headroom"}
-"""Commands that never train: they may use XLA:CPU's faster scheduler (see `vsfl._jax_setup`)."""
-SIMULATION_ONLY_BENCHES = {"sim", "parity", "ground"}
-
-
 def _command_of(argv: list[str]) -> tuple[str | None, str | None]:
     words = [a for a in argv if not a.startswith("-")]
     return (words[0] if words else None, words[1] if len(words) > 1 else None)
@@ -58,12 +53,12 @@ def _command_of(argv: list[str]) -> tuple[str | None, str | None]:
 
 def main() -> None:
     """Entry point: run the app, turning user errors into one line and exit code 2."""
-    from vsfl._jax_setup import allow_concurrent_scheduler, enable_compilation_cache
+    from vsfl._jax_setup import configure_xla
+    from vsfl.commands import SIMULATION_ONLY
 
     command, sub = _command_of(sys.argv[1:])
-    if command in SIMULATION_ONLY_COMMANDS or (command == "bench" and sub in SIMULATION_ONLY_BENCHES):
-        allow_concurrent_scheduler()
-    enable_compilation_cache()
+    path = f"{command} {sub}" if command == "bench" else command
+    configure_xla(simulation_only=path in SIMULATION_ONLY, compilation_cache=True)
     from vsfl.errors import UserError
     from vsfl.game.level import InvalidLevel, LevelFormatError
 

@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 
 from vsfl.checks import number_range
+from vsfl.commands import simulation_only
 
 
 def bench_sim(
@@ -106,3 +107,4 @@ def bench_parity(
 def register_bench(bench_app: typer.Typer) -> None:
     bench_app.command("sim")(bench_sim)
     bench_app.command("parity")(bench_parity)
+    simulation_only("bench sim", "bench parity")

@@ -22,6 +22,8 @@ from typing import Annotated
 
 import typer
 
+from vsfl.commands import simulation_only
+
 
 def _progress_factory(progress):
     def factory(description: str, total: int, unit: str):
@@ -215,7 +217,9 @@ def bench_ground(
 
 def register(app: typer.Typer) -> None:
     app.command("ground")(ground)
+    simulation_only("ground")
 
 
 def register_bench(bench_app: typer.Typer) -> None:
     bench_app.command("ground")(bench_ground)
+    simulation_only("bench ground")

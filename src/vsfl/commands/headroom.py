@@ -18,6 +18,8 @@ from typing import Annotated
 
 import typer
 
+from vsfl.commands import simulation_only
+
 
 def summary_table(rows: list[tuple[str, dict | None, str]]):
     """A rich Table of per-suite aggregates: (suite, summary or None, status)."""
@@ -87,3 +89,4 @@ def headroom(
 
 def register(app: typer.Typer) -> None:
     app.command("headroom")(headroom)
+    simulation_only("headroom")

@@ -17,6 +17,7 @@ from typing import Annotated
 
 import typer
 
+from vsfl.commands import simulation_only
 from vsfl.errors import UserError
 from vsfl.game.level import Level, LevelFormatError, LevelProblem
 
@@ -117,3 +118,4 @@ def render(
 def register(app: typer.Typer) -> None:
     app.command("validate")(validate)
     app.command("render")(render)
+    simulation_only("validate", "render")

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import typer
 
+from vsfl.commands import simulation_only
 from vsfl.errors import UserError
 
 
@@ -57,3 +58,4 @@ def simulate(
 
 def register(app: typer.Typer) -> None:
     app.command("simulate")(simulate)
+    simulation_only("simulate")

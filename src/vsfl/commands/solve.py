@@ -8,6 +8,8 @@ from pathlib import Path
 
 import typer
 
+from vsfl.commands import simulation_only
+
 
 def _solve_and_report(level, name: str, out_dir: Path, max_clicks: int) -> dict:
     """Render `level`, search its best plan of at most `max_clicks` clicks, write the PNG, the GIF
@@ -72,3 +74,4 @@ def solve(
 
 def register(app: typer.Typer) -> None:
     app.command("solve")(solve)
+    simulation_only("solve")

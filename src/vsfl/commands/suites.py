@@ -15,6 +15,8 @@ from typing import Annotated
 
 import typer
 
+from vsfl.commands import simulation_only
+
 
 def suites(
     sheet: Annotated[Path | None, typer.Option("--sheet", metavar="DIR", help="Write one contact sheet PNG per present suite into "
@@ -73,3 +75,4 @@ def _headroom_status(name: str) -> str:
 
 def register(app: typer.Typer) -> None:
     app.command("suites")(suites)
+    simulation_only("suites")

@@ -1,5 +1,5 @@
 """Run a batched function across all local devices (the CPU cores exposed by
-`vsfl._jax_setup`, or the GPUs).
+`vsfl.configure_xla`, or the GPUs).
 
 `device_parallel(fn)` returns a function with the same signature and results as
 `jax.jit(fn)` for arguments whose leaves all have the same leading batch axis: the batch is
