@@ -7,6 +7,6 @@ import os
 os.environ.setdefault("VSFL_JAX_CACHE", "off")
 
 # The XLA:CPU set-up of the command line (every core a JAX device), before any test uses JAX.
-import vsfl  # noqa: E402
+import vsfl
 
 vsfl.configure_xla()
