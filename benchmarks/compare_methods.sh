@@ -1,30 +1,36 @@
 #!/usr/bin/env bash
-# The cpu-preset comparison of the eight methods of thesis §5.2 (issue 4): 3 seeds each, zero-shot
-# evaluation on the test suites present, then the plots and the summary table.
+# The comparison of the eight methods of thesis §5.2 at the cpu preset: 3 seeds each, zero-shot
+# evaluation on every test suite, then the plots and the summary tables.
 #
 #     bash benchmarks/compare_methods.sh [OUT_DIR]      (default runs/compare-cpu)
 #
-# Rerunning it resumes: a finished method is skipped, a started one continues from its checkpoint.
-# The default pool is copied once into OUT_DIR/pool.jsonl, so that every V- method trains on the
-# same levels while the shipped pool grows. Each method's wall time goes to OUT_DIR/times.tsv.
+# Environment: STEPS (training agent-steps per seed; default the preset's 200,000), EVAL_EVERY
+# (iterations between evaluations; default the preset's), EPISODES (per test level; default the
+# preset's 10; the thesis' protocol is 20), METHODS (default all eight, in the issue's order: DR,
+# SFL, V-Uniform, V-SFL first), VSFL (the vsfl command), NICENESS (default 5).
+# The issue's 5 M-step comparison (benchmarks/RESULTS.md):
+#     STEPS=5000000 EVAL_EVERY=61 EPISODES=20 bash benchmarks/compare_methods.sh runs/compare-5m
+#
+# Rerunning it resumes: `vsfl train` continues a run folder that holds the same run, and a
+# finished one returns at once. The PLR family runs its seeds one after another (--lanes map) so
+# that the replay coin branches for real (under vmap both branches would run). Each method's
+# wall time goes to OUT_DIR/times.tsv.
 set -euo pipefail
 out=${1:-runs/compare-cpu}
 vsfl=${VSFL:-vsfl}
 niceness=${NICENESS:-5}
-suites=${SUITES:-vlm-shift,procedural-shift,procedural-rotate,handmade}
-methods=(dr plr accel sfl v-uniform v-plr v-accel v-sfl)
+methods=(${METHODS:-dr sfl v-uniform v-sfl plr accel v-plr v-accel})
 mkdir -p "$out"
-if [[ ! -f "$out/pool.jsonl" ]]; then
-  cp src/vsfl/data/pools/default.jsonl "$out/pool.jsonl"
-fi
 for m in "${methods[@]}"; do
-  if [[ -f "$out/$m/.finished" ]]; then continue; fi
-  args=(train --method "$m" --preset cpu --seeds 3 --lanes map --eval-suites "$suites" --out "$out/$m" --quiet)
-  if [[ "$m" == v-* ]]; then args+=(--pool "$out/pool.jsonl"); fi
-  if [[ -d "$out/$m/checkpoints" ]]; then args=(train --out "$out/$m" --resume --quiet); fi
+  args=(train --method "$m" --preset cpu --seeds 3 --out "$out/$m" --quiet)
+  [[ -n "${STEPS:-}" ]] && args+=(--steps "$STEPS")
+  [[ -n "${EVAL_EVERY:-}" ]] && args+=(--eval-every "$EVAL_EVERY")
+  [[ -n "${EPISODES:-}" ]] && args+=(--eval-episodes "$EPISODES")
+  case "$m" in plr|accel|v-plr|v-accel) args+=(--lanes map);; esac
   start=$(date +%s)
   nice -n "$niceness" "$vsfl" "${args[@]}"
   printf '%s\t%s\n' "$m" "$(( $(date +%s) - start ))" >> "$out/times.tsv"
-  touch "$out/$m/.finished"
 done
-nice -n "$niceness" "$vsfl" plot "${methods[@]/#/$out/}" --out "$out/plots"
+runs=()
+for m in "${methods[@]}"; do runs+=("$out/$m"); done
+nice -n "$niceness" "$vsfl" plot "${runs[@]}" --out "$out/plots"
