@@ -147,8 +147,13 @@ def evaluate(
     greedy: Annotated[bool, typer.Option("--greedy", help="Argmax actions (one episode per level: the game is deterministic).")] = False,
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for eval.json and eval.csv [default: RUN_DIR/eval-<iteration>].")] = None,
     seed: Annotated[int, typer.Option(help="Seed of the episodes' random draws.")] = 0,
+    cvar: Annotated[bool, typer.Option("--cvar", help="Instead: CVaR on fresh generated levels (the SFL paper's protocol).")] = False,
+    cvar_levels: Annotated[int, typer.Option(help="--cvar: fresh levels to generate.", callback=POSITIVE)] = 10_000,
+    cvar_generator: Annotated[str, typer.Option(help="--cvar: generator of the fresh levels.")] = "random",
+    alpha: Annotated[list[float] | None, typer.Option(help="--cvar: worst fraction(s) of levels, in (0, 1] (repeatable) [default: 0.01 0.05 0.1 0.2 0.5 1].")] = None,
 ) -> None:
-    """Zero-shot success of a checkpoint, per level and per set, for every seed of the run."""
+    """Zero-shot success of a checkpoint, per level and per set, for every seed of the run; with
+    --cvar, its success on fresh generated levels and the mean over the worst alpha of them."""
     from vsfl.experiments import evaluate as ev
     from vsfl.experiments.testsets import evaluation_sets
     from vsfl.ppo import checkpoint
@@ -157,6 +162,9 @@ def evaluate(
     checkpoint.load_config(root / str(iteration))  # a damaged checkpoint fails here, before any work
     if out is not None and out.exists() and not out.is_dir():
         raise UserError(f"--out {out} is a file; a folder for eval.json and eval.csv is expected there")
+    if cvar:
+        _evaluate_cvar(root, iteration, out, episodes, seed, cvar_levels, cvar_generator, alpha)
+        return
     suites = suite if suite else (None if not levels else [])
     sets, notes = evaluation_sets(suites, levels)
     console = _console()
@@ -169,6 +177,22 @@ def evaluate(
     from rich.console import Console
 
     Console().print(ev.result_table(result))
+    console.print("wrote " + ", ".join(str(p) for p in written))
+
+
+def _evaluate_cvar(root: Path, iteration: int, out: Path | None, episodes: int, seed: int, levels: int,
+                   generator: str, alphas: list[float] | None) -> None:
+    from vsfl.experiments import cvar as cv
+
+    chosen = tuple(alphas) if alphas else cv.DEFAULT_ALPHAS
+    for a in chosen:
+        cv.cvar([0.0], a)  # a bad --alpha fails before any work
+    console = _console()
+    console.print(f"CVaR: {levels:,} fresh {generator} levels x {episodes} episodes, checkpoint {iteration}")
+    result = cv.evaluate_cvar(root / str(iteration), generator=generator, levels=levels, episodes=episodes,
+                              alphas=chosen, seed=seed)
+    written = cv.write_cvar(out if out is not None else root.parent / f"cvar-{iteration}", result)
+    print("\n".join(cv.cvar_lines(result)))  # the result, on stdout
     console.print("wrote " + ", ".join(str(p) for p in written))
 
 
