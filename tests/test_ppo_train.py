@@ -1,5 +1,7 @@
-"""End to end on the real env: a tiny PPO run learns a trivial level, and a killed-and-resumed
-run ends with exactly the parameters of an uninterrupted one."""
+"""End to end on the real env: a tiny PPO run (`make_train` through the loop of `vsfl train`,
+`run_loop`) learns a trivial level, and its policy rebuilds from the checkpoint alone. (The
+loop's exact resume is tested in test_experiments_loop.py and, on real runs, in
+test_cli_learning.py.)"""
 
 import json
 
@@ -9,14 +11,14 @@ import numpy as np
 import pytest
 
 from vsfl.errors import UserError
+from vsfl.experiments.loop import METRICS_FILE, Program, run_loop
 from vsfl.game import env
 from vsfl.game.level import Level
 from vsfl.game.level_arrays import from_level
 from vsfl.ppo import checkpoint
 from vsfl.ppo.config import PPOConfig
-from vsfl.ppo.driver import METRICS_FILE, run_training
 from vsfl.ppo.scoring import make_evaluate
-from vsfl.ppo.train import constant_level_source, make_trainer
+from vsfl.ppo.train import constant_level_source, make_train, seed_keys
 
 # One eliminable block right under the ball: clicking it (action 1) at once solves in 3
 # decisions (1.1 s); never clicking times out at 15 s. Actions 2-6 click nothing.
@@ -29,13 +31,15 @@ CONFIG = PPOConfig(num_envs=16, num_steps=64, num_minibatches=2, update_epochs=4
 
 @pytest.fixture(scope="module")
 def trainer():
-    return make_trainer(CONFIG, level_source=constant_level_source(TRIVIAL))
+    return make_train(CONFIG, level_source=constant_level_source(TRIVIAL))
 
 
 @pytest.fixture(scope="module")
 def uninterrupted(trainer, tmp_path_factory):
     run_dir = tmp_path_factory.mktemp("full")
-    state = run_training(trainer, run_dir, seeds=[3], progress=False)
+    program = Program.from_train(trainer, [{"seed": 3}], lambda: trainer.init_lanes(seed_keys([3])))
+    state, finished = run_loop(program, run_dir, progress=False, run_info={"seeds": [3]})
+    assert finished
     return run_dir, state
 
 
@@ -61,44 +65,14 @@ def test_tiny_run_learns_to_click_at_once(trainer, uninterrupted):
 
 
 @pytest.mark.slow
-def test_resume_after_a_kill_equals_the_uninterrupted_run(trainer, uninterrupted, tmp_path):
-    full_dir, full_state = uninterrupted
-    run_training(trainer, tmp_path, seeds=[3], progress=False, stop_after_chunks=1)  # "killed" after chunk 1
-    assert checkpoint.latest_iteration(tmp_path) == 6
-    # A partial line from the kill is dropped, the lines after the checkpoint rewritten.
-    with open(tmp_path / METRICS_FILE, "a") as log:
-        log.write('{"iteration": 7, "seed": 3, "charts/episode_ret')
-    resumed = run_training(trainer, tmp_path, seeds=[3], progress=False, resume=True)
-    for a, b in zip(jax.tree.leaves(resumed.runner.params), jax.tree.leaves(full_state.runner.params)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    for a, b in zip(jax.tree.leaves(resumed.runner.opt_state), jax.tree.leaves(full_state.runner.opt_state)):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    np.testing.assert_array_equal(np.asarray(resumed.key), np.asarray(full_state.key))
-    assert (tmp_path / METRICS_FILE).read_text() == (full_dir / METRICS_FILE).read_text()
-
-
-@pytest.mark.slow
 def test_policy_rebuilds_from_the_checkpoint_alone(uninterrupted):
     run_dir, state = uninterrupted
     config, networks, params, info = checkpoint.load_policy(run_dir)
     assert config == CONFIG and info["seeds"] == [3]
     obs = jnp.zeros((1, 122)).at[0, 0].set(0.5)
-    expected = make_trainer(CONFIG).networks.logits(jax.tree.map(lambda x: x[0], state.runner.params), obs)
+    expected = make_train(CONFIG).networks.logits(jax.tree.map(lambda x: x[0], state.runner.params), obs)
     got = networks.logits(jax.tree.map(lambda x: jnp.asarray(x)[0], params), obs)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(expected))
-
-
-@pytest.mark.slow
-def test_resume_refuses_a_changed_config_and_a_fresh_run_refuses_an_used_folder(uninterrupted):
-    run_dir, _ = uninterrupted
-    other = make_trainer(CONFIG.replace(learning_rate=5e-4), level_source=constant_level_source(TRIVIAL))
-    with pytest.raises(UserError, match="learning_rate"):
-        run_training(other, run_dir, seeds=[3], progress=False, resume=True)
-    with pytest.raises(UserError, match="already holds a run"):
-        run_training(other, run_dir, seeds=[3], progress=False)
-    with pytest.raises(UserError, match="seeds"):
-        run_training(make_trainer(CONFIG, level_source=constant_level_source(TRIVIAL)), run_dir, seeds=[4],
-                     progress=False, resume=True)
 
 
 def test_missing_checkpoint_is_a_user_error(tmp_path):

@@ -64,26 +64,17 @@ def bench_parity(
 ) -> None:
     """Outcome agreement (solved within 15 s or not) of the JAX and pymunk backends at 60 Hz."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
     from rich.table import Table
 
     from vsfl.experiments.parity import run_parity
     from vsfl.physics.jax_sim import resolve_kernel
+    from vsfl.progress import progress_bar, rate_advance
 
     console = Console()
     console.print(f"JAX physics kernel: {resolve_kernel()}")
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), console=console) as progress:
+    with progress_bar(elapsed=False, console=console) as progress:
         def factory(family, total):
-            task = progress.add_task(family, total=total, rate="")
-
-            def advance(n):
-                progress.advance(task, n)
-                t = progress.tasks[task]
-                if t.elapsed:
-                    progress.update(task, rate=f"{t.completed / t.elapsed:,.0f} cases/s")
-
-            return advance
+            return rate_advance(progress, progress.add_task(family, total=total, rate=""), "cases")
 
         rows, seconds = run_parity(random_levels, plans_per_level, seed, factory, contact_slots)
     table = Table(title=f"vsfl bench parity: JAX vs pymunk at 60 Hz ({seconds:.0f} s)")

@@ -134,14 +134,8 @@ class _Progress:
 
     def __init__(self, target: int, already: int, every: int = 10):
         from rich.console import Console
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
+
+        from vsfl.progress import progress_bar
 
         self.console = Console(stderr=True)
         self.every = every
@@ -149,10 +143,7 @@ class _Progress:
         self.started = time.monotonic()
         self.already = already
         self.live = self.console.is_terminal
-        self.progress = Progress(
-            TextColumn("[bold]generate"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-            TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=self.console, disable=not self.live,
-        )  # fmt: skip
+        self.progress = progress_bar("[bold]generate", field="info", console=self.console, enabled=self.live)
         self.task = self.progress.add_task("generate", total=target, completed=already, info="")
 
     def __enter__(self) -> Self:

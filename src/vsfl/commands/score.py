@@ -53,18 +53,11 @@ def register(app: typer.Typer) -> None:
         """Score every level of POOL from 1 to 100 with a VLM (temperature 0.4) and plot the
         histogram (thesis Figure 5.9). Run again to resume."""
         from rich.console import Console
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
 
         from vsfl.generators.vlm.evaluate import default_scores_path, plot_score_histogram, score_levels, score_summary
         from vsfl.generators.vlm.pool import load_pool
         from vsfl.generators.vlm.session import open_model
+        from vsfl.progress import progress_bar
 
         terminate_as_interrupt()
         levels = load_pool(pool)
@@ -87,11 +80,7 @@ def register(app: typer.Typer) -> None:
         started = time.monotonic()
         totals = {"records": 0, "rejected": 0, "prompt": 0, "completion": 0, "cost": 0.0, "unknown_cost": 0}
         with open_model(spec, seed=seed) as session:
-            progress = Progress(
-                TextColumn("[bold]score"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-                TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=console,
-                disable=not console.is_terminal,
-            )  # fmt: skip
+            progress = progress_bar("[bold]score", field="info", console=console, enabled=console.is_terminal)
             with progress:
                 task = progress.add_task("score", total=len(levels), info="")
 

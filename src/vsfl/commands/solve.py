@@ -13,26 +13,18 @@ def _solve_and_report(level, name: str, out_dir: Path, max_clicks: int) -> dict:
     """Render `level`, search its best plan of at most `max_clicks` clicks, write the PNG, the GIF
     of the solved rollout (when one is found) and `<name>_solution.json`; return that report."""
     from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from vsfl.experiments.solve import count_candidates, rollout_gif, search_solution
     from vsfl.game.render import render_level, save_png
+    from vsfl.progress import progress_bar, rate_advance
 
     console = Console(stderr=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     picture = save_png(render_level(level), out_dir / f"{name}.png")
     console.print(f"rendered {picture}")
     total = count_candidates(level, max_clicks)
-    with Progress(TextColumn("searching plans"), BarColumn(), MofNCompleteColumn(),
-                  TextColumn("{task.fields[rate]}"), TimeRemainingColumn(), console=console) as progress:
-        task = progress.add_task("search", total=total, rate="")
-
-        def advance(n):
-            progress.advance(task, n)
-            t = progress.tasks[task]
-            if t.elapsed:
-                progress.update(task, rate=f"{t.completed / t.elapsed:,.0f} plans/s")
-
+    with progress_bar("searching plans", elapsed=False, console=console) as progress:
+        advance = rate_advance(progress, progress.add_task("search", total=total, rate=""), "plans")
         solution = search_solution(level, max_clicks, progress=advance)
     report = solution.to_json()
     if solution.plan is not None:

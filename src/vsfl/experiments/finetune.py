@@ -20,7 +20,6 @@ lane on its own level in single-task mode) and checkpoints/, as a training run d
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import jax
@@ -29,28 +28,18 @@ import jax.numpy as jnp
 from vsfl import __version__
 from vsfl.checks import LEARNING_RATE, check_number
 from vsfl.curriculum.common import make_pool_source
+from vsfl.curriculum.fixed import make_lane_level_curriculum
 from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
 from vsfl.experiments import headroom
-from vsfl.experiments.loop import (
-    CHECKPOINT_EVERY_S,
-    RUN_FILE,
-    Program,
-    check_run_folder,
-    console_note,
-    progress_of,
-    read_run_file,
-    run_loop,
-)
+from vsfl.experiments.loop import Program
 from vsfl.experiments.presets import budget_config, get_preset
-from vsfl.experiments.tensorboard import following
-from vsfl.experiments.testsets import LevelSet, load_level_set, merge_sets, read_levels, write_levels
+from vsfl.experiments.runs import EvalHook, load_spec, start_or_resume
+from vsfl.experiments.testsets import LevelSet, load_level_set, merge_sets, read_levels
 from vsfl.ppo import checkpoint
 from vsfl.ppo.config import PPOConfig
-from vsfl.ppo.networks import make_networks
-from vsfl.ppo.runner import Runner, make_optimizer
-from vsfl.ppo.scoring import make_rollout_and_score
-from vsfl.ppo.train import TrainState
+from vsfl.ppo.networks import Networks, make_networks
+from vsfl.ppo.train import make_train, seed_keys
 
 LEVELS_FILE = "levels.json"
 SCRATCH = "scratch"
@@ -167,12 +156,12 @@ def lanes_of(spec: FinetuneSpec, levels: LevelSet) -> list[dict]:
     return [{"seed": s, "level": name} for s in spec.seeds for name in levels.names]
 
 
-def initial_params(spec: FinetuneSpec):
-    """The starting parameters [seeds] (source or fresh) with the critic swapped in if asked."""
-    networks = make_networks(spec.ppo)
+def initial_params(spec: FinetuneSpec, networks: Networks | None = None):
+    """The starting parameters [seeds] (source or fresh, from `networks`, default
+    `make_networks(spec.ppo)`) with the critic swapped in if asked."""
     if spec.source == SCRATCH:
-        keys = jnp.stack([jax.random.PRNGKey(s) for s in spec.seeds])
-        params = jax.jit(jax.vmap(networks.init))(keys)
+        networks = make_networks(spec.ppo) if networks is None else networks
+        params = jax.jit(jax.vmap(networks.init))(seed_keys(spec.seeds))
     else:
         _, params, _, _ = _source_params(spec.source)
     params = jax.tree.map(jnp.asarray, params)
@@ -185,93 +174,70 @@ def initial_params(spec: FinetuneSpec):
     return params
 
 
+def _lane_levels(spec: FinetuneSpec, levels: LevelSet):
+    """The level of every single-task lane (seed-major: lane (i, j) = seed i on level j)."""
+    return jax.tree.map(lambda x: jnp.tile(x, (len(spec.seeds),) + (1,) * (x.ndim - 1)), levels.arrays)
+
+
 def make_program(spec: FinetuneSpec, levels: LevelSet) -> Program:
-    """The loop program of a fine-tuning run (see the module docstring)."""
-    config = spec.ppo
-    networks = make_networks(config)
-    rollout_and_score = make_rollout_and_score(config, config.env_params(), networks)
+    """The loop program of a fine-tuning run (see the module docstring): `make_train` on fresh
+    levels of the set for every episode (multi-task), or with each lane's own level as its
+    curriculum state (single-task, `make_lane_level_curriculum`), started from
+    `initial_params` with a fresh optimiser."""
+    if spec.mode == "single":
+        train = make_train(spec.ppo, make_lane_level_curriculum())
+    else:
+        train = make_train(spec.ppo, level_source=make_pool_source(levels.arrays))
     lanes = lanes_of(spec, levels)
-    source = make_pool_source(levels.arrays)
-    optimizer = make_optimizer(config)
 
     def initial_state():
-        params = initial_params(spec)
-        if spec.mode == "single":  # seed-major: lane (i, j) = seed i on level j
+        params = initial_params(spec, train.networks)
+        if spec.mode == "single":
             n = levels.size
             params = jax.tree.map(lambda x: jnp.repeat(x, n, axis=0), params)
-            lane_level = jax.tree.map(lambda x: jnp.tile(x, (len(spec.seeds),) + (1,) * (x.ndim - 1)),
-                                      levels.arrays)
+            lane_level = _lane_levels(spec, levels)
             seeds = [lane["seed"] * 1_000_003 + j for lane, j in zip(lanes, list(range(n)) * len(spec.seeds))]
         else:
             lane_level = None
             seeds = [lane["seed"] for lane in lanes]
-        keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
-        zero = jnp.zeros((len(lanes),), jnp.int32)
-        runner = Runner(params=params, opt_state=jax.jit(jax.vmap(optimizer.init))(params), train_iterations=zero,
-                        train_steps=zero, score_steps=zero, gradient_steps=zero)
-        return TrainState(runner=runner, curriculum_state=lane_level,
-                          key=jax.vmap(lambda k: jax.random.fold_in(k, 7))(keys))
+        keys = jax.vmap(lambda k: jax.random.fold_in(k, 7))(seed_keys(seeds))
+        return jax.jit(jax.vmap(train.start))(params, keys, lane_level)
 
-    def step(state: TrainState, index):
-        key, iteration_key = jax.random.split(state.key)
-        level_key, rollout_key = jax.random.split(iteration_key)
-        if spec.mode == "single":
-            train_levels = jax.tree.map(lambda x: jnp.broadcast_to(x, (config.num_envs,) + x.shape),
-                                        state.curriculum_state)
-            runner, _scores, metrics = rollout_and_score(state.runner, rollout_key, train_levels, True)
-        else:
-            train_levels = jax.vmap(source)(jax.random.split(level_key, config.num_envs))
-            runner, _scores, metrics = rollout_and_score(state.runner, rollout_key, train_levels, True, resample=source)
-        return TrainState(runner=runner, curriculum_state=state.curriculum_state, key=key), metrics
-
-    return Program(config=config, lanes=lanes, initial_state=initial_state, step=step)
+    return Program.from_train(train, lanes, initial_state)
 
 
-class FinetuneEvalHook:
-    """Success on the fine-tuning levels before, every `eval_every` iterations and at the end:
-    multi-task on every level (per source set too, when several), single-task each lane on its
-    own level. Lines go to eval.jsonl as in training runs."""
+class FinetuneEvalHook(EvalHook):
+    """Success on the fine-tuning levels (`EvalHook`'s schedule): multi-task on every level (per
+    source set too, when several), single-task each lane on its own level."""
 
-    def __init__(self, run_dir: Path, spec: FinetuneSpec, levels: LevelSet, lanes: list[dict], console=None):
-        networks = make_networks(spec.ppo)
+    def __init__(self, run_dir: Path, spec: FinetuneSpec, levels: LevelSet, lanes: list[dict], networks: Networks,
+                 console=None):
         env_params = spec.ppo.env_params()
-        self.mode = spec.mode
         if spec.mode == "single":
-            lane_levels = jax.tree.map(lambda x: jnp.tile(x, (len(spec.seeds),) + (1,) * (x.ndim - 1)), levels.arrays)
-            self.evaluator = ev.Evaluator(networks, env_params, episodes=spec.eval_episodes, lane_levels=lane_levels,
-                                          lane_set_name="level")
+            evaluator = ev.Evaluator(networks, env_params, episodes=spec.eval_episodes,
+                                     lane_levels=_lane_levels(spec, levels), lane_set_name="level")
         else:
-            self.evaluator = ev.Evaluator(networks, env_params, [levels], episodes=spec.eval_episodes)
-        self.level_names, self.set_of = levels.names, _set_of_levels(levels, spec.level_specs)
-        self.path = Path(run_dir) / ev.EVAL_FILE
-        self.lanes, self.every, self.console = lanes, spec.eval_every, console
+            evaluator = ev.Evaluator(networks, env_params, [levels], episodes=spec.eval_episodes)
+        super().__init__(run_dir, evaluator, lanes, spec.eval_every, console)
+        self.mode, self.set_of = spec.mode, _set_of_levels(levels, spec.level_specs)
         found = headroom.for_set(levels)
         self.headroom = None if found is None else found.summary()
-        self.last = 0
 
-    def __call__(self, state: TrainState, iteration: int, finished: bool) -> None:
-        if not (iteration == 0 or finished or (self.every > 0 and iteration // self.every > self.last // self.every)):
-            return
-        self.last = iteration
-        success = self.evaluator(state.runner.params, jax.random.fold_in(jax.random.PRNGKey(0), iteration))
-        if self.mode == "multi":
-            (_name, rates), = success.items()
-            split = {part: rates[:, [i for i, s in enumerate(self.set_of) if s == part]]
-                     for part in dict.fromkeys(self.set_of)}
-            success = {"finetune": rates, **(split if len(split) > 1 else {})}
-        else:
-            success = {"finetune": success["level"]}
-        progress = progress_of(state)
-        lines = ev.eval_lines(iteration, self.lanes, success, {k: progress[k] for k in ("train_steps", "score_steps")},
-                              self.evaluator.episodes, False)
-        with open(self.path, "a") as f:
-            f.writelines(json.dumps(line) + "\n" for line in lines)
-        if self.console is not None:
-            rates = success["finetune"].mean(axis=1)
-            steps = sum(progress["train_steps"]) // max(len(self.lanes), 1)
-            self.console.print(f"eval @ iteration {iteration} ({steps:,} train steps/lane): fine-tuning levels "
-                               f"{100 * rates.mean():.1f}% (lanes {' '.join(f'{100 * r:.0f}%' for r in rates)}; "
-                               f"{headroom.describe(self.headroom)})")
+    def success(self, params, key: jax.Array) -> dict:
+        success = self.evaluator(params, key)
+        if self.mode == "single":
+            return {"finetune": success["level"]}
+        (_name, rates), = success.items()
+        split = {part: rates[:, [i for i, s in enumerate(self.set_of) if s == part]]
+                 for part in dict.fromkeys(self.set_of)}
+        return {"finetune": rates, **(split if len(split) > 1 else {})}
+
+    def summary(self, iteration: int, success: dict, progress: dict[str, list[int]]) -> str:
+        rates = success["finetune"].mean(axis=1)
+        steps = sum(progress["train_steps"]) // max(len(self.lanes), 1)
+        return (f"eval @ iteration {iteration} ({steps:,} train steps/lane): fine-tuning levels "
+                f"{100 * rates.mean():.1f}% (lanes {' '.join(f'{100 * r:.0f}%' for r in rates)}; "
+                f"{headroom.describe(self.headroom)})")
 
 
 def _set_of_levels(levels: LevelSet, specs: list[str]) -> list[str]:
@@ -285,50 +251,23 @@ def finetune(spec: FinetuneSpec, levels: LevelSet, run_dir: str | Path, *, resum
              progress: bool = True, stop_after_chunks: int | None = None, console=None,
              tensorboard: bool = False):
     """Run or resume the fine-tuning run `spec` in `run_dir`. Returns (state, finished)."""
-    run_dir = Path(run_dir)
-    check_run_folder(run_dir)
     program = make_program(spec, levels)
-    hook = FinetuneEvalHook(run_dir, spec, levels, program.lanes, console)
-    on_chunk, tb_log = following(hook, run_dir, tensorboard)  # fails fast without tensorboardX
-    if console is not None:
-        for note in levels.notes:
-            console.print(f"note: {note}")
-    if not resume:
-        if checkpoint.latest_iteration(run_dir) is not None:
-            raise UserError(f"{run_dir} already holds a run; use --resume or another folder")
-        if run_dir.exists() and any(run_dir.iterdir()):
-            raise UserError(f"{run_dir} is not empty; choose another folder (or --resume a run there)")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        info = spec.to_json()
-        info["level_set"] = {"name": levels.name, "size": levels.size, "hash": levels.content_hash(),
-                             "left_out": levels.notes}
-        (run_dir / RUN_FILE).write_text(json.dumps(info, indent=1) + "\n")
-        write_levels(run_dir / LEVELS_FILE, levels)
+    hook = FinetuneEvalHook(Path(run_dir), spec, levels, program.lanes, program.networks, console)
+    info = spec.to_json()
+    info["level_set"] = {"name": levels.name, "size": levels.size, "hash": levels.content_hash(),
+                         "left_out": levels.notes}
     run_info = {"kind": "finetune", "method": spec.source_method, "seeds": spec.seeds, "mode": spec.mode,
                 "critic_method": spec.critic_method}
-    try:
-        return run_loop(program, run_dir, resume=resume, run_info=run_info, on_chunk=on_chunk, progress=progress,
-                        checkpoint_every_s=CHECKPOINT_EVERY_S, stop_after_chunks=stop_after_chunks, label="finetune", extra_logs=(ev.EVAL_FILE,),
-                        note=console_note(console), on_resume=lambda step: setattr(hook, "last", step))
-    finally:
-        if tb_log is not None:
-            tb_log.close()
+    return start_or_resume(run_dir, program, hook, record=info, run_info=run_info, resume=resume,
+                           level_files={LEVELS_FILE: levels}, label="finetune", notes=levels.notes,
+                           progress=progress, stop_after_chunks=stop_after_chunks, console=console,
+                           tensorboard=tensorboard)
 
 
 def load_run(run_dir: str | Path) -> tuple[FinetuneSpec, LevelSet]:
     """The spec and levels of an existing fine-tuning run (for --resume)."""
-    run_dir = Path(run_dir)
-    path = run_dir / RUN_FILE
-    if not path.is_file():
-        raise UserError(f"nothing to resume in {run_dir}: no {RUN_FILE} (not a fine-tuning run folder)")
-    data = read_run_file(path)
-    if data.get("kind") != "finetune":
-        raise UserError(f"{run_dir} is a {data.get('kind')} run, not a fine-tuning run")
-    try:
-        spec = _spec_of(data)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise UserError(f"{path}: not a fine-tuning run's record ({type(exc).__name__}: {exc})") from None
-    return spec, read_levels(run_dir / LEVELS_FILE)
+    spec = load_spec(run_dir, "finetune", "fine-tuning run", _spec_of)
+    return spec, read_levels(Path(run_dir) / LEVELS_FILE)
 
 
 def _spec_of(data: dict) -> FinetuneSpec:

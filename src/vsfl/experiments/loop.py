@@ -1,15 +1,16 @@
 """The host loop of training and fine-tuning runs: jitted chunks of iterations over a lane axis
 (seeds, or seed x level pairs), run until every lane has spent its TRAINING-step budget.
 
-Why not `vsfl.ppo.driver.run_training`: it runs a fixed number of iterations
-(`PPOConfig.num_iterations`), but under PLR⊥ / ACCEL only about half of the iterations train
-(the new-level branch only scores), so a run must go on until `runner.train_iterations`
-reaches `num_iterations`; and SFL / V-SFL must get the iteration index unbatched so that their
-re-evaluation stays a real `lax.cond` under the vmap over seeds. This loop does both:
+The iteration is `vsfl.ppo.train.Train.step` (`Program.from_train`), the one training path; this
+loop adds what a run needs around it. Under PLR⊥ / ACCEL only about half of the iterations train
+(the new-level branch only scores), so a run goes on until `runner.train_iterations` reaches
+`num_iterations` rather than for a fixed number of iterations; and SFL / V-SFL get the iteration
+index unbatched so that their re-evaluation stays a real `lax.cond` under the vmap over seeds:
 
 * an iteration of lane l is `step(state_l, index)` with the loop index unbatched (vmap
-  in_axes None; or the lanes run one after another with `lax.map`, `Program.lane_mode`), then frozen (the state kept as it was) once the lane's budget is spent, so
-  lanes that finish early wait for the others without training further;
+  in_axes None; or the lanes run one after another with `lax.map`, `Program.lane_mode`), then
+  frozen (the state kept as it was) once the lane's budget is spent, so lanes that finish
+  early wait for the others without training further;
 * chunks of `iterations_per_chunk` iterations (`lax.scan`) run until every lane is done; the
   lanes are sharded over the JAX devices when their number divides evenly, else on one device;
 * after each chunk: metric lines (`metrics.jsonl`, one per iteration and still-active lane),
@@ -38,8 +39,9 @@ from vsfl.errors import UserError
 from vsfl.experiments.timing import RunTiming
 from vsfl.ppo import checkpoint
 from vsfl.ppo.config import PPOConfig
-from vsfl.ppo.driver import training_progress
-from vsfl.ppo.train import TrainState
+from vsfl.ppo.networks import Networks
+from vsfl.ppo.train import Train, TrainState
+from vsfl.progress import training_progress
 
 METRICS_FILE = "metrics.jsonl"
 CHECKPOINT_EVERY_S = 30.0
@@ -71,6 +73,15 @@ class Program:
     """How lanes share a device: "vmap" (one batched program, the default) or "map" (`lax.map`:
     one lane after another inside the chunk, so every `lax.cond` whose predicate differs between
     lanes -- PLR⊥'s replay coin, an env reset -- stays a real branch instead of running both)."""
+    networks: Networks | None = None
+    """The networks of the state's parameters (for evaluation hooks); None when not known."""
+
+    @classmethod
+    def from_train(cls, train: Train, lanes: list[dict], initial_state: Callable[[], TrainState],
+                   lane_mode: str = "vmap") -> Program:
+        """The program that runs `train.step` (config and networks from `train`)."""
+        return cls(config=train.config, lanes=lanes, initial_state=initial_state, step=train.step,
+                   lane_mode=lane_mode, networks=train.networks)
 
 
 def _json_value(x: Any):

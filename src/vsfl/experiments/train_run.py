@@ -28,42 +28,24 @@ import json
 from pathlib import Path
 from typing import Any
 
-import jax
-import jax.numpy as jnp
-
 from vsfl import __version__
 from vsfl.checks import LEARNING_RATE, check_number
 from vsfl.curriculum.registry import METHODS, POOL_METHODS, make_curriculum
-from vsfl.curriculum.types import Callbacks
 from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
 from vsfl.experiments import headroom
-from vsfl.experiments.loop import (
-    CHECKPOINT_EVERY_S,
-    RUN_FILE,
-    Program,
-    check_run_folder,
-    console_note,
-    progress_of,
-    read_run_file,
-    run_loop,
-)
+from vsfl.experiments.loop import RUN_FILE, Program, check_run_folder
 from vsfl.experiments.presets import budget_config, get_preset
-from vsfl.experiments.tensorboard import following
+from vsfl.experiments.runs import EvalHook, load_spec, start_or_resume
 from vsfl.experiments.testsets import (
     LevelSet,
     default_pool_path,
     evaluation_sets,
     load_level_set,
     read_levels,
-    write_levels,
 )
-from vsfl.ppo import checkpoint
 from vsfl.ppo.config import PPOConfig
-from vsfl.ppo.networks import make_networks
-from vsfl.ppo.runner import init_runner
-from vsfl.ppo.scoring import make_estimate_success, make_rollout_and_score
-from vsfl.ppo.train import TrainState
+from vsfl.ppo.train import TrainState, make_train, seed_keys
 
 POOL_SNAPSHOT = "pool.json"
 
@@ -149,71 +131,30 @@ def spec_from_json(data: dict) -> TrainSpec:
 
 
 def make_program(spec: TrainSpec, pool: LevelSet | None) -> Program:
-    """The loop program of a training run: PPO driven by the method's curriculum, the PPO
-    iteration index passed unbatched to `Curriculum.step`."""
-    config = spec.ppo
-    networks = make_networks(config)
-    env_params = config.env_params()
-    rollout_and_score = make_rollout_and_score(config, env_params, networks)
-    estimate_success = make_estimate_success(config, env_params, networks)
-    callbacks = Callbacks(rollout_and_score=rollout_and_score, estimate_success=estimate_success,
-                          num_envs=config.num_envs)
+    """The loop program of a training run: `make_train` driven by the method's curriculum, one
+    lane per seed."""
     curriculum = make_curriculum(spec.method, spec.curriculum, pool=None if pool is None else pool.arrays)
-
-    def initial_state():
-        keys = jnp.stack([jax.random.PRNGKey(s) for s in spec.seeds])
-        params_keys, curriculum_keys, run_keys = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 3))(keys), 1, 0)
-        # Two programs: the runner's is the same for every method (compiled once per cache).
-        runner = jax.jit(jax.vmap(lambda k: init_runner(config, networks, k)))(params_keys)
-        return TrainState(runner=runner, curriculum_state=jax.jit(jax.vmap(curriculum.init))(curriculum_keys),
-                          key=run_keys)
-
-    def step(state: TrainState, index):
-        key, iteration_key = jax.random.split(state.key)
-        curriculum_state, runner, metrics = curriculum.step(state.curriculum_state, state.runner, iteration_key,
-                                                            callbacks, iteration=index)
-        return TrainState(runner=runner, curriculum_state=curriculum_state, key=key), metrics
-
-    return Program(config=config, lanes=[{"seed": s} for s in spec.seeds], initial_state=initial_state, step=step,
-                   lane_mode=spec.lane_mode)
+    train = make_train(spec.ppo, curriculum)
+    return Program.from_train(train, [{"seed": s} for s in spec.seeds], lambda: train.init_lanes(seed_keys(spec.seeds)),
+                              lane_mode=spec.lane_mode)
 
 
-class EvalHook:
-    """`on_chunk` hook: evaluate every lane on the test sets before training, every `every`
-    iterations (at the first chunk boundary at or after each multiple) and when the run ends;
-    append the lines to run_dir/eval.jsonl and print a one-line summary (each set's success
-    next to its random-policy success and solvable share, `vsfl.experiments.headroom`)."""
+class ZeroShotEvalHook(EvalHook):
+    """Zero-shot evaluation of every lane on the test sets (`EvalHook`'s schedule); the summary
+    gives each set's success next to its random-policy success and solvable share
+    (`vsfl.experiments.headroom`)."""
 
     def __init__(self, run_dir: Path, networks, env_params, sets: list[LevelSet], lanes: list[dict], episodes: int,
                  every: int, greedy: bool = False, console=None, seed: int = 0):
-        self.path = Path(run_dir) / ev.EVAL_FILE
-        self.evaluator = ev.Evaluator(networks, env_params, sets, episodes=episodes, greedy=greedy)
-        self.lanes, self.every, self.console, self.seed = lanes, every, console, seed
+        super().__init__(run_dir, ev.Evaluator(networks, env_params, sets, episodes=episodes, greedy=greedy), lanes,
+                         every, console, seed)
         self.headroom, self.headroom_notes = headroom.summaries(sets)
-        self.last = 0
-        """The iteration of the last evaluation (a resumed run sets it to its checkpoint's)."""
 
-    def due(self, iteration: int, finished: bool) -> bool:
-        if iteration == 0 or finished:
-            return True
-        return self.every > 0 and iteration // self.every > self.last // self.every
-
-    def __call__(self, state: TrainState, iteration: int, finished: bool) -> None:
-        if not self.due(iteration, finished):
-            return
-        self.last = iteration
-        success = self.evaluator(state.runner.params, jax.random.fold_in(jax.random.PRNGKey(self.seed), iteration))
-        progress = progress_of(state)
-        lines = ev.eval_lines(iteration, self.lanes, success, {k: progress[k] for k in ("train_steps", "score_steps")},
-                              self.evaluator.episodes, self.evaluator.greedy)
-        with open(self.path, "a") as f:
-            f.writelines(json.dumps(line) + "\n" for line in lines)
-        if self.console is not None:
-            summary = ev.summarise(success)
-            parts = [f"{name} {100 * s['mean']:.1f}% ({headroom.describe(self.headroom.get(name))})"
-                     for name, s in summary.items()]
-            steps = sum(progress["train_steps"]) // max(len(self.lanes), 1)
-            self.console.print(f"eval @ iteration {iteration} ({steps:,} train steps/seed): " + ", ".join(parts))
+    def summary(self, iteration: int, success: dict, progress: dict[str, list[int]]) -> str:
+        parts = [f"{name} {100 * s['mean']:.1f}% ({headroom.describe(self.headroom.get(name))})"
+                 for name, s in ev.summarise(success).items()]
+        steps = sum(progress["train_steps"]) // max(len(self.lanes), 1)
+        return f"eval @ iteration {iteration} ({steps:,} train steps/seed): " + ", ".join(parts)
 
 
 def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume: bool = False,
@@ -224,8 +165,7 @@ def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume
     folder that holds the same run's files but no checkpoint yet (killed before its first
     one). With no suite and no level set to evaluate on (`eval_suites == []`, no
     `eval_levels`) the run does no zero-shot evaluation."""
-    run_dir = Path(run_dir)
-    check_run_folder(run_dir)
+    check_run_folder(Path(run_dir))  # before the test sets load
     no_evaluation = spec.eval_suites == [] and not spec.eval_levels
     sets, notes = ([], []) if no_evaluation else evaluation_sets(spec.eval_suites, spec.eval_levels)
     info = spec.to_json()
@@ -233,32 +173,16 @@ def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume
     info["eval"]["hashes"] = {s.name: s.content_hash() for s in sets}
     info["eval"]["notes"] = notes
     program = make_program(spec, pool)
-    hook = None if no_evaluation else EvalHook(run_dir, make_networks(spec.ppo), spec.ppo.env_params(), sets,
-                                               program.lanes, spec.eval_episodes, spec.eval_every, spec.eval_greedy,
-                                               console)
-    if console is not None:
-        headroom_notes = hook.headroom_notes if hook is not None else []
-        for note in notes + (pool.notes if pool is not None else []) + headroom_notes:
-            console.print(f"note: {note}")
-        if no_evaluation:
-            console.print("note: --eval-suites none and no --eval-levels: no zero-shot evaluation during this run")
-    on_chunk, tb_log = following(hook, run_dir, tensorboard)  # fails fast without tensorboardX
-    if not resume:
-        if checkpoint.latest_iteration(run_dir) is not None:
-            raise UserError(f"{run_dir} already holds a run; use --resume or another folder")
-        if run_dir.exists() and any(run_dir.iterdir()) and not restart:
-            raise UserError(f"{run_dir} is not empty; choose another folder (or --resume a run there)")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / RUN_FILE).write_text(json.dumps(info, indent=1) + "\n")
-        if pool is not None:
-            write_levels(run_dir / POOL_SNAPSHOT, pool)
-    try:
-        return run_loop(program, run_dir, resume=resume, run_info=_run_info(spec), on_chunk=on_chunk, progress=progress,
-                        checkpoint_every_s=CHECKPOINT_EVERY_S, stop_after_chunks=stop_after_chunks, extra_logs=(ev.EVAL_FILE,), note=console_note(console),
-                        on_resume=None if hook is None else (lambda step: setattr(hook, "last", step)))
-    finally:
-        if tb_log is not None:
-            tb_log.close()
+    hook = None if no_evaluation else ZeroShotEvalHook(run_dir, program.networks, spec.ppo.env_params(), sets,
+                                                       program.lanes, spec.eval_episodes, spec.eval_every,
+                                                       spec.eval_greedy, console)
+    notes = notes + (pool.notes if pool is not None else []) + ([] if hook is None else hook.headroom_notes)
+    if no_evaluation:
+        notes.append("--eval-suites none and no --eval-levels: no zero-shot evaluation during this run")
+    return start_or_resume(run_dir, program, hook, record=info, run_info=_run_info(spec), resume=resume,
+                           level_files=None if pool is None else {POOL_SNAPSHOT: pool}, notes=notes,
+                           progress=progress, stop_after_chunks=stop_after_chunks, console=console,
+                           tensorboard=tensorboard, restart=restart)
 
 
 def _run_info(spec: TrainSpec) -> dict:
@@ -269,18 +193,8 @@ def _run_info(spec: TrainSpec) -> dict:
 def load_run(run_dir: str | Path) -> tuple[TrainSpec, LevelSet | None]:
     """The spec and pool of an existing training run (for --resume). Raises `UserError` when the
     folder holds no run."""
-    run_dir = Path(run_dir)
-    path = run_dir / RUN_FILE
-    if not path.is_file():
-        raise UserError(f"nothing to resume in {run_dir}: no {RUN_FILE} (not a training run folder)")
-    data = read_run_file(path)
-    if data.get("kind") != "train":
-        raise UserError(f"{run_dir} is a {data.get('kind')} run, not a training run")
-    try:
-        spec = spec_from_json(data)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise UserError(f"{path}: not a training run's record ({type(exc).__name__}: {exc})") from None
-    pool = read_levels(run_dir / POOL_SNAPSHOT) if spec.pool is not None else None
+    spec = load_spec(run_dir, "train", "training run", spec_from_json)
+    pool = read_levels(Path(run_dir) / POOL_SNAPSHOT) if spec.pool is not None else None
     return spec, pool
 
 

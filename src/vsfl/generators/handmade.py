@@ -226,13 +226,13 @@ def solve_design(design: Design, habits: list[list[tuple[float, int]]]) -> dict[
 def regenerate_handmade(directory: Path | None = None) -> Path:
     """Search every design and write the handmade suite file. Returns its path. Minutes."""
     import jax
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     import vsfl
     from vsfl.generators.suites import REGENERATE_HANDMADE, write_suite
+    from vsfl.progress import progress_bar
 
     entries = []
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()) as bar:
+    with progress_bar(field=None, remaining=False) as bar:
         task = bar.add_task("template habits", total=len(DESIGNS) + 1)
         habits = template_habits()
         bar.advance(task)

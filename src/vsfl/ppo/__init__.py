@@ -1,5 +1,7 @@
-"""PPO for the I-PHYRE game: networks, GAE, losses, rollout, update, the jitted training loop,
-checkpoints and the host driver (see docs/ppo.md).
+"""PPO for the I-PHYRE game: networks, GAE, losses, rollout, update, the one training path
+(`train.make_train`: init and a jittable per-iteration step, PureJaxRL style) and checkpoints
+(see docs/ppo.md). The host loop that runs it with logs and resume is
+`vsfl.experiments.loop.run_loop`.
 
 XLA:CPU settings (one CPU device per core, no concurrency-optimised scheduler, which deadlocked
 vmapped training) are applied by `vsfl._jax_setup` when `vsfl` is imported.

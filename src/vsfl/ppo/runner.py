@@ -49,9 +49,14 @@ def learning_rate_at(config: PPOConfig, slot: jnp.ndarray) -> jnp.ndarray:
     return config.learning_rate * jnp.clip(fraction, 0.0, 1.0)
 
 
-def init_runner(config: PPOConfig, networks: Networks, key: jax.Array) -> Runner:
-    """Fresh parameters and optimiser state, counters at 0."""
-    params = networks.init(key)
+def runner_from_params(config: PPOConfig, params: dict) -> Runner:
+    """A learner that starts from `params` (fresh ones, or a checkpoint's to fine-tune): a fresh
+    optimiser state, counters at 0."""
     zero = jnp.zeros((), jnp.int32)
     return Runner(params=params, opt_state=make_optimizer(config).init(params), train_iterations=zero,
                   train_steps=zero, score_steps=zero, gradient_steps=zero)
+
+
+def init_runner(config: PPOConfig, networks: Networks, key: jax.Array) -> Runner:
+    """Fresh parameters and optimiser state, counters at 0."""
+    return runner_from_params(config, networks.init(key))

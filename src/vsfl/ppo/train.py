@@ -1,51 +1,88 @@
-"""The training loop, PureJaxRL style: one training iteration is a pure function, a chunk of
-iterations is a `lax.scan` of it, and the whole run is a scan of all iterations, so
+"""The one training path, PureJaxRL style: a training iteration is a pure function
+`step(state, iteration) -> (state, metrics)`, and a whole run is a `lax.scan` of it, so
 
     train = make_train(config)            # plain PPO on the template
     state, metrics = jax.jit(train)(key)  # or jax.jit(jax.vmap(train))(keys) for several seeds
 
-Host code that logs and checkpoints (`vsfl.ppo.driver`) runs `Trainer.run_chunk` instead, one
-jitted chunk of `iterations_per_chunk` iterations at a time.
+Every iteration asks a curriculum (`Curriculum.step`, which calls `rollout_and_score` with
+train=True at most once and gets the iteration index). Without one, it is
+`vsfl.curriculum.fixed.make_level_source_curriculum(level_source)`: one rollout in which every
+episode starts on a fresh level of the level source (a constant source, the default template, is
+single-level PPO).
 
-An iteration either asks the curriculum (`Curriculum.step`, which calls `rollout_and_score` with
-train=True exactly once) or, with no curriculum, trains on one rollout in which every episode
-starts on a fresh level of the level source (a constant source is single-level PPO).
+The host loop of `vsfl train` and `vsfl finetune` (`vsfl.experiments.loop.run_loop`: metrics,
+checkpoints, evaluation, resume) runs the same `step` in jitted chunks over a lane axis, with the
+iteration index unbatched, starting from `Train.init_lanes` (fresh lanes, one per seed) or
+`Train.start` (given parameters: fine-tuning).
 """
 
 from __future__ import annotations
 
-from typing import Any, NamedTuple
+import dataclasses
+from collections.abc import Callable
+from typing import Any
 
 import jax
+import jax.numpy as jnp
 from flax import struct
 
+from vsfl.curriculum.fixed import make_level_source_curriculum
 from vsfl.curriculum.types import Callbacks, Curriculum, LevelSource
 from vsfl.ppo.config import PPOConfig
 from vsfl.ppo.networks import Networks, make_networks
-from vsfl.ppo.runner import Runner, init_runner
+from vsfl.ppo.runner import Runner, init_runner, runner_from_params
 from vsfl.ppo.scoring import make_estimate_success, make_rollout_and_score
 
 
 @struct.dataclass
 class TrainState:
     """Everything a run carries between iterations (and all a resume needs besides the config):
-    the learner, the curriculum's pytree (None without a curriculum) and the PRNG key."""
+    the learner, the curriculum's pytree (None for a level source) and the PRNG key."""
 
     runner: Runner
     curriculum_state: Any
     key: jax.Array
 
 
-class Trainer(NamedTuple):
-    """init: key -> TrainState. run_chunk: (state, num_iterations: static int) -> (state, metrics
-    with a leading [num_iterations] axis). train: key -> (state, metrics [num_iterations]) for the
-    whole run. All pure, jittable and vmappable over seeds."""
+@dataclasses.dataclass(frozen=True, eq=False)
+class Train:
+    """What `make_train` returns. Calling it is `train`.
+
+    config:   the PPO config.
+    networks: the actor and critic (`make_networks(config)`), for evaluating the state's params.
+    init:     key -> TrainState: fresh parameters, curriculum state and run key, split from `key`.
+    start:    (params, key, curriculum_state=None) -> TrainState: a run from given parameters (a
+              checkpoint's, to fine-tune) with a fresh optimiser, counters at 0, `key` as the run
+              key and `curriculum_state` as given (None: none).
+    step:     (TrainState, iteration i32[]) -> (TrainState, metrics of scalars): one iteration.
+              The iteration index goes to `Curriculum.step(..., iteration=index)`; pass it
+              unbatched (vmap in_axes None) when vmapping over seeds, so that SFL's and V-SFL's
+              re-evaluation stays a real `lax.cond`. Metrics hold the curriculum's and the
+              training rollout's, and `charts/train_iterations`.
+    train:    key -> (TrainState, metrics [num_iterations]): `init` then `config.num_iterations`
+              steps (iteration 0, 1, ...) in one `lax.scan`.
+    init_lanes: host function, keys [L] -> TrainState [L]: `jax.vmap(init)(keys)`, computed as
+              two jitted programs, the runner's (the same for every curriculum, so a persistent
+              compilation cache serves every method) and the curriculum's.
+
+    init, start, step and train are pure, jittable and vmappable.
+    """
 
     config: PPOConfig
     networks: Networks
-    init: Any
-    run_chunk: Any
-    train: Any
+    init: Callable[[jax.Array], TrainState]
+    start: Callable[..., TrainState]
+    step: Callable[[TrainState, jax.Array], tuple[TrainState, dict]]
+    train: Callable[[jax.Array], tuple[TrainState, dict]]
+    init_lanes: Callable[[jax.Array], TrainState]
+
+    def __call__(self, key: jax.Array) -> tuple[TrainState, dict]:
+        return self.train(key)
+
+
+def seed_keys(seeds) -> jax.Array:
+    """The PRNG keys [len(seeds)] of integer seeds, `jax.random.PRNGKey(seed)` each."""
+    return jnp.stack([jax.random.PRNGKey(s) for s in seeds])
 
 
 def constant_level_source(level) -> LevelSource:
@@ -63,52 +100,44 @@ def template_level_source() -> LevelSource:
     return constant_level_source(template())
 
 
-def make_trainer(config: PPOConfig, curriculum: Curriculum | None = None, level_source: LevelSource | None = None,
-                 env_params=None, env=None) -> Trainer:
-    """A `Trainer` for `config`. Without a curriculum, `level_source` (default: the template)
-    gives each episode's level. `env_params` defaults to `config.env_params()`; `env` to
-    `vsfl.game.env`."""
+def make_train(config: PPOConfig, curriculum: Curriculum | None = None, level_source: LevelSource | None = None,
+               env_params=None, env=None) -> Train:
+    """The `Train` of `config` driven by `curriculum`, or, without one, by fresh levels of
+    `level_source` for every episode (default: the template). `env_params` defaults to
+    `config.env_params()`; `env` to `vsfl.game.env`."""
     if curriculum is not None and level_source is not None:
         raise ValueError("give a curriculum (which owns its level source) or a level source, not both")
+    if curriculum is None:
+        curriculum = make_level_source_curriculum(template_level_source() if level_source is None else level_source)
     networks = make_networks(config)
     env_params = config.env_params() if env_params is None else env_params
-    rollout_and_score = make_rollout_and_score(config, env_params, networks, env=env)
-    estimate_success = make_estimate_success(config, env_params, networks, env=env)
-    callbacks = Callbacks(rollout_and_score=rollout_and_score, estimate_success=estimate_success,
+    callbacks = Callbacks(rollout_and_score=make_rollout_and_score(config, env_params, networks, env=env),
+                          estimate_success=make_estimate_success(config, env_params, networks, env=env),
                           num_envs=config.num_envs)
-    if curriculum is None and level_source is None:
-        level_source = template_level_source()
+
+    def start(params, key: jax.Array, curriculum_state=None) -> TrainState:
+        return TrainState(runner=runner_from_params(config, params), curriculum_state=curriculum_state, key=key)
 
     def init(key: jax.Array) -> TrainState:
         params_key, curriculum_key, run_key = jax.random.split(key, 3)
-        curriculum_state = None if curriculum is None else curriculum.init(curriculum_key)
-        return TrainState(runner=init_runner(config, networks, params_key), curriculum_state=curriculum_state,
-                          key=run_key)
+        return TrainState(runner=init_runner(config, networks, params_key),
+                          curriculum_state=curriculum.init(curriculum_key), key=run_key)
 
-    def iteration(state: TrainState, _unused=None):
+    def init_lanes(keys: jax.Array) -> TrainState:
+        params_keys, curriculum_keys, run_keys = jnp.moveaxis(jax.vmap(lambda k: jax.random.split(k, 3))(keys), 1, 0)
+        runner = jax.jit(jax.vmap(lambda k: init_runner(config, networks, k)))(params_keys)
+        return TrainState(runner=runner, curriculum_state=jax.jit(jax.vmap(curriculum.init))(curriculum_keys),
+                          key=run_keys)
+
+    def step(state: TrainState, iteration: jax.Array) -> tuple[TrainState, dict]:
         key, iteration_key = jax.random.split(state.key)
-        if curriculum is None:
-            level_key, rollout_key = jax.random.split(iteration_key)
-            levels = jax.vmap(level_source)(jax.random.split(level_key, config.num_envs))
-            runner, _, metrics = rollout_and_score(state.runner, rollout_key, levels, True, resample=level_source)
-            curriculum_state = None
-        else:
-            curriculum_state, runner, metrics = curriculum.step(state.curriculum_state, state.runner, iteration_key,
-                                                                callbacks)
+        curriculum_state, runner, metrics = curriculum.step(state.curriculum_state, state.runner, iteration_key,
+                                                            callbacks, iteration=iteration)
         metrics = {**metrics, "charts/train_iterations": runner.train_iterations}
         return TrainState(runner=runner, curriculum_state=curriculum_state, key=key), metrics
 
-    def run_chunk(state: TrainState, num_iterations: int):
-        return jax.lax.scan(iteration, state, None, length=num_iterations)
-
     def train(key: jax.Array):
-        return run_chunk(init(key), config.num_iterations)
+        return jax.lax.scan(step, init(key), jnp.arange(config.num_iterations, dtype=jnp.int32))
 
-    return Trainer(config=config, networks=networks, init=init, run_chunk=run_chunk, train=train)
-
-
-def make_train(config: PPOConfig, curriculum: Curriculum | None = None, level_source: LevelSource | None = None,
-               env_params=None, env=None):
-    """`train(key) -> (TrainState, metrics)`: the whole run as one pure function (see module
-    docstring)."""
-    return make_trainer(config, curriculum, level_source, env_params, env).train
+    return Train(config=config, networks=networks, init=init, start=start, step=step, train=train,
+                 init_lanes=init_lanes)

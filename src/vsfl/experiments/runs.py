@@ -1,0 +1,131 @@
+"""What `vsfl train` (`train_run`) and `vsfl finetune` (`finetune`) share around the loop, so the
+two commands differ only in their spec and their program:
+
+* `start_or_resume`: a fresh run checks that its folder is new, writes run.json (the spec's
+  record) and its level snapshots, then runs the program through `run_loop` with the evaluation
+  hook (and the TensorBoard follower); a resumed run goes straight to `run_loop`;
+* `load_spec`: the spec recorded in a run folder's run.json, for --resume;
+* `EvalHook`: the evaluation schedule and eval.jsonl lines both commands write.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import jax
+
+from vsfl.errors import UserError
+from vsfl.experiments import evaluate as ev
+from vsfl.experiments.loop import (
+    CHECKPOINT_EVERY_S,
+    RUN_FILE,
+    Program,
+    check_run_folder,
+    console_note,
+    progress_of,
+    read_run_file,
+    run_loop,
+)
+from vsfl.experiments.tensorboard import following
+from vsfl.experiments.testsets import LevelSet, write_levels
+from vsfl.ppo import checkpoint
+from vsfl.ppo.train import TrainState
+
+
+class EvalHook:
+    """`on_chunk` hook of `run_loop`: evaluate every lane before training, every `every`
+    iterations (at the first chunk boundary at or after each multiple) and when the run ends;
+    append the lines to run_dir/eval.jsonl and print `summary(...)` on `console`.
+
+    A command's hook gives `summary` and, when its success rates are not the evaluator's own
+    (per set), `success`."""
+
+    def __init__(self, run_dir: Path, evaluator: ev.Evaluator, lanes: list[dict], every: int, console=None,
+                 seed: int = 0):
+        self.path = Path(run_dir) / ev.EVAL_FILE
+        self.evaluator, self.lanes, self.every, self.console, self.seed = evaluator, lanes, every, console, seed
+        self.last = 0
+        """The iteration of the last evaluation (a resumed run sets it to its checkpoint's)."""
+
+    def due(self, iteration: int, finished: bool) -> bool:
+        if iteration == 0 or finished:
+            return True
+        return self.every > 0 and iteration // self.every > self.last // self.every
+
+    def success(self, params, key: jax.Array) -> dict:
+        """{set name: success rates [lanes, levels]} of `params` (lane axis first)."""
+        return self.evaluator(params, key)
+
+    def summary(self, iteration: int, success: dict, progress: dict[str, list[int]]) -> str:
+        """The console line of an evaluation."""
+        raise NotImplementedError
+
+    def __call__(self, state: TrainState, iteration: int, finished: bool) -> None:
+        if not self.due(iteration, finished):
+            return
+        self.last = iteration
+        success = self.success(state.runner.params, jax.random.fold_in(jax.random.PRNGKey(self.seed), iteration))
+        progress = progress_of(state)
+        lines = ev.eval_lines(iteration, self.lanes, success, {k: progress[k] for k in ("train_steps", "score_steps")},
+                              self.evaluator.episodes, self.evaluator.greedy)
+        with open(self.path, "a") as f:
+            f.writelines(json.dumps(line) + "\n" for line in lines)
+        if self.console is not None:
+            self.console.print(self.summary(iteration, success, progress))
+
+
+def start_or_resume(run_dir: str | Path, program: Program, hook: EvalHook | None, *, record: dict, run_info: dict,
+                    resume: bool = False, level_files: Mapping[str, LevelSet] | None = None, label: str = "train",
+                    notes: Sequence[str] = (), progress: bool = True, stop_after_chunks: int | None = None,
+                    console=None, tensorboard: bool = False, restart: bool = False) -> tuple[TrainState, bool]:
+    """Run `program` in `run_dir` afresh or (`resume`) from its latest checkpoint, with `hook`
+    as the evaluation (None: none) and `--tensorboard` event files when asked; returns
+    (final state with a lane axis, finished).
+
+    A fresh run refuses a folder that holds a checkpoint, or any file unless `restart` (the same
+    run killed before its first checkpoint), then writes `record` to run.json and each LevelSet
+    of `level_files` (file name -> set) into the folder. `run_info` goes into every checkpoint;
+    `notes` are printed as "note: ..." lines on `console` first."""
+    run_dir = Path(run_dir)
+    check_run_folder(run_dir)
+    if console is not None:
+        for note in notes:
+            console.print(f"note: {note}")
+    on_chunk, tb_log = following(hook, run_dir, tensorboard)  # fails fast without tensorboardX
+    if not resume:
+        if checkpoint.latest_iteration(run_dir) is not None:
+            raise UserError(f"{run_dir} already holds a run; use --resume or another folder")
+        if run_dir.exists() and any(run_dir.iterdir()) and not restart:
+            raise UserError(f"{run_dir} is not empty; choose another folder (or --resume a run there)")
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / RUN_FILE).write_text(json.dumps(record, indent=1) + "\n")
+        for name, levels in (level_files or {}).items():
+            write_levels(run_dir / name, levels)
+    try:
+        return run_loop(program, run_dir, resume=resume, run_info=run_info, on_chunk=on_chunk, progress=progress,
+                        checkpoint_every_s=CHECKPOINT_EVERY_S, stop_after_chunks=stop_after_chunks, label=label,
+                        extra_logs=(ev.EVAL_FILE,), note=console_note(console),
+                        on_resume=None if hook is None else (lambda step: setattr(hook, "last", step)))
+    finally:
+        if tb_log is not None:
+            tb_log.close()
+
+
+def load_spec(run_dir: str | Path, kind: str, noun: str, parse: Callable[[dict], Any]):
+    """`parse(record)` of the run.json in `run_dir`, whose "kind" must be `kind` (`noun`, e.g.
+    "training run", names it in the errors). Raises `UserError` when the folder holds no such
+    run or its record does not parse."""
+    run_dir = Path(run_dir)
+    path = run_dir / RUN_FILE
+    if not path.is_file():
+        raise UserError(f"nothing to resume in {run_dir}: no {RUN_FILE} (not a {noun} folder)")
+    data = read_run_file(path)
+    if data.get("kind") != kind:
+        raise UserError(f"{run_dir} is a {data.get('kind')} run, not a {noun}")
+    try:
+        return parse(data)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise UserError(f"{path}: not a {noun}'s record ({type(exc).__name__}: {exc})") from None
