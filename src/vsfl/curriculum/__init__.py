@@ -3,6 +3,8 @@
 * `buffer`   the PLR level buffer: insert, replay distribution, sampling, score updates
 * `scores`   PLR scores from a rollout, learnability p(1-p), the V-SFL weight, SFL top-K
 * `dr`, `plr`, `accel`, `sfl`, `vsfl`   one strategy each (`Curriculum(name, init, step)`)
+* `fixed`    the curricula that do not adapt: a level source (plain PPO, multi-task
+  fine-tuning) and a lane's own level (single-task fine-tuning)
 * `registry` `make_curriculum(method, config, level_source, pool, mutator)` for
   dr | plr | accel | sfl | v-uniform | v-plr | v-accel | v-sfl
 
