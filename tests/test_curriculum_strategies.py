@@ -378,3 +378,27 @@ def test_reevaluation_follows_a_given_iteration_and_stays_a_branch_under_vmap(me
     per_seed = jax.make_jaxpr(vmapped(0))(states, runners, keys, jnp.zeros(2, jnp.int32))
     # an unbatched iteration keeps the re-evaluation a real conditional; a batched one does not
     assert "cond[" in str(shared) and "cond[" not in str(per_seed)
+
+
+def test_fixed_curricula_train_every_iteration_on_their_levels_and_add_no_metrics():
+    from vsfl.curriculum.fixed import make_lane_level_curriculum, make_level_source_curriculum
+
+    source = make_level_source_curriculum(random_source)
+    assert source.init(jax.random.key(0)) is None
+    state, runner, metrics = jax.jit(lambda r, k: source.step(None, r, k, CALLBACKS))(new_runner(), jax.random.key(1))
+    assert state is None and int(runner["train_calls"]) == 1 and bool(runner["resampled"])
+    assert sorted(metrics) == ["losses/stub"]
+    assert len(set(np.asarray(runner["train_levels"].ball[:, 0]).tolist())) == NUM_ENVS  # a fresh level per env
+
+    lane = make_lane_level_curriculum()
+    with pytest.raises(ValueError, match="no level of its own"):
+        lane.init(jax.random.key(0))
+    levels = jax.vmap(with_ball_x)(jnp.asarray([150.0, 350.0]))  # two lanes, one level each
+    step = jax.jit(jax.vmap(lambda s, r, k: lane.step(s, r, k, CALLBACKS), in_axes=(0, 0, None)))
+    runners = jax.vmap(lambda _: new_runner())(jnp.arange(2))
+    states, runners, metrics = step(levels, runners, jax.random.key(2))
+    np.testing.assert_array_equal(np.asarray(states.ball), np.asarray(levels.ball))
+    np.testing.assert_array_equal(np.asarray(runners["train_levels"].ball[:, :, 0]), [[150.0] * NUM_ENVS,
+                                                                                      [350.0] * NUM_ENVS])
+    assert not bool(runners["resampled"].any()) and sorted(metrics) == ["losses/stub"]
+    assert make_lane_level_curriculum(levels).init(jax.random.key(0)) is levels

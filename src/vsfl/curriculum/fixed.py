@@ -7,7 +7,7 @@
 * `make_lane_level_curriculum(level)`: every env plays one level, every episode, every
   iteration (single-task fine-tuning). Its state IS that level (an unbatched `LevelArrays`),
   so the lanes of one vmapped program each hold their own: start each lane with its level as
-  the curriculum state (`vsfl.ppo.train.Train.start`); `init` gives `level` to every lane.
+  the curriculum state (`vsfl.ppo.train.Train.start_lanes`); `init` gives `level` to every lane.
 
 Neither scores levels nor adds metrics of its own: an iteration's metrics are its training
 rollout's.

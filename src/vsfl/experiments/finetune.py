@@ -201,7 +201,7 @@ def make_program(spec: FinetuneSpec, levels: LevelSet) -> Program:
             lane_level = None
             seeds = [lane["seed"] for lane in lanes]
         keys = jax.vmap(lambda k: jax.random.fold_in(k, 7))(seed_keys(seeds))
-        return jax.jit(jax.vmap(train.start))(params, keys, lane_level)
+        return train.start_lanes(params, keys, lane_level)
 
     return Program.from_train(train, lanes, initial_state)
 

@@ -49,14 +49,18 @@ def learning_rate_at(config: PPOConfig, slot: jnp.ndarray) -> jnp.ndarray:
     return config.learning_rate * jnp.clip(fraction, 0.0, 1.0)
 
 
-def runner_from_params(config: PPOConfig, params: dict) -> Runner:
-    """A learner that starts from `params` (fresh ones, or a checkpoint's to fine-tune): a fresh
-    optimiser state, counters at 0."""
+def init_runner(config: PPOConfig, networks: Networks, key: jax.Array) -> Runner:
+    """Fresh parameters and optimiser state, counters at 0."""
+    params = networks.init(key)
     zero = jnp.zeros((), jnp.int32)
     return Runner(params=params, opt_state=make_optimizer(config).init(params), train_iterations=zero,
                   train_steps=zero, score_steps=zero, gradient_steps=zero)
 
 
-def init_runner(config: PPOConfig, networks: Networks, key: jax.Array) -> Runner:
-    """Fresh parameters and optimiser state, counters at 0."""
-    return runner_from_params(config, networks.init(key))
+def runners_from_params(config: PPOConfig, params: dict) -> Runner:
+    """Host function: learners [L] that start from `params` (leading lane axis; a checkpoint's,
+    to fine-tune), with fresh optimiser states (one jitted program) and counters at 0. The
+    params are kept as given, arrays and shardings, not copied through a jit."""
+    zero = jnp.zeros((int(jax.tree.leaves(params)[0].shape[0]),), jnp.int32)
+    return Runner(params=params, opt_state=jax.jit(jax.vmap(make_optimizer(config).init))(params),
+                  train_iterations=zero, train_steps=zero, score_steps=zero, gradient_steps=zero)

@@ -13,7 +13,7 @@ single-level PPO).
 The host loop of `vsfl train` and `vsfl finetune` (`vsfl.experiments.loop.run_loop`: metrics,
 checkpoints, evaluation, resume) runs the same `step` in jitted chunks over a lane axis, with the
 iteration index unbatched, starting from `Train.init_lanes` (fresh lanes, one per seed) or
-`Train.start` (given parameters: fine-tuning).
+`Train.start_lanes` (given parameters: fine-tuning).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from vsfl.curriculum.fixed import make_level_source_curriculum
 from vsfl.curriculum.types import Callbacks, Curriculum, LevelSource
 from vsfl.ppo.config import PPOConfig
 from vsfl.ppo.networks import Networks, make_networks
-from vsfl.ppo.runner import Runner, init_runner, runner_from_params
+from vsfl.ppo.runner import Runner, init_runner, runners_from_params
 from vsfl.ppo.scoring import make_estimate_success, make_rollout_and_score
 
 
@@ -51,9 +51,6 @@ class Train:
     config:   the PPO config.
     networks: the actor and critic (`make_networks(config)`), for evaluating the state's params.
     init:     key -> TrainState: fresh parameters, curriculum state and run key, split from `key`.
-    start:    (params, key, curriculum_state=None) -> TrainState: a run from given parameters (a
-              checkpoint's, to fine-tune) with a fresh optimiser, counters at 0, `key` as the run
-              key and `curriculum_state` as given (None: none).
     step:     (TrainState, iteration i32[]) -> (TrainState, metrics of scalars): one iteration.
               The iteration index goes to `Curriculum.step(..., iteration=index)`; pass it
               unbatched (vmap in_axes None) when vmapping over seeds, so that SFL's and V-SFL's
@@ -64,17 +61,21 @@ class Train:
     init_lanes: host function, keys [L] -> TrainState [L]: `jax.vmap(init)(keys)`, computed as
               two jitted programs, the runner's (the same for every curriculum, so a persistent
               compilation cache serves every method) and the curriculum's.
+    start_lanes: host function, (params [L], keys [L], curriculum_state [L] = None) ->
+              TrainState [L]: lanes that start from given parameters (a checkpoint's, to
+              fine-tune; `ppo.runner.runners_from_params`: a fresh optimiser, counters at 0),
+              `keys` as their run keys and `curriculum_state` as given (None: none).
 
-    init, start, step and train are pure, jittable and vmappable.
+    init, step and train are pure, jittable and vmappable.
     """
 
     config: PPOConfig
     networks: Networks
     init: Callable[[jax.Array], TrainState]
-    start: Callable[..., TrainState]
     step: Callable[[TrainState, jax.Array], tuple[TrainState, dict]]
     train: Callable[[jax.Array], tuple[TrainState, dict]]
     init_lanes: Callable[[jax.Array], TrainState]
+    start_lanes: Callable[..., TrainState]
 
     def __call__(self, key: jax.Array) -> tuple[TrainState, dict]:
         return self.train(key)
@@ -115,9 +116,6 @@ def make_train(config: PPOConfig, curriculum: Curriculum | None = None, level_so
                           estimate_success=make_estimate_success(config, env_params, networks, env=env),
                           num_envs=config.num_envs)
 
-    def start(params, key: jax.Array, curriculum_state=None) -> TrainState:
-        return TrainState(runner=runner_from_params(config, params), curriculum_state=curriculum_state, key=key)
-
     def init(key: jax.Array) -> TrainState:
         params_key, curriculum_key, run_key = jax.random.split(key, 3)
         return TrainState(runner=init_runner(config, networks, params_key),
@@ -129,6 +127,9 @@ def make_train(config: PPOConfig, curriculum: Curriculum | None = None, level_so
         return TrainState(runner=runner, curriculum_state=jax.jit(jax.vmap(curriculum.init))(curriculum_keys),
                           key=run_keys)
 
+    def start_lanes(params, keys: jax.Array, curriculum_state=None) -> TrainState:
+        return TrainState(runner=runners_from_params(config, params), curriculum_state=curriculum_state, key=keys)
+
     def step(state: TrainState, iteration: jax.Array) -> tuple[TrainState, dict]:
         key, iteration_key = jax.random.split(state.key)
         curriculum_state, runner, metrics = curriculum.step(state.curriculum_state, state.runner, iteration_key,
@@ -139,5 +140,5 @@ def make_train(config: PPOConfig, curriculum: Curriculum | None = None, level_so
     def train(key: jax.Array):
         return jax.lax.scan(step, init(key), jnp.arange(config.num_iterations, dtype=jnp.int32))
 
-    return Train(config=config, networks=networks, init=init, start=start, step=step, train=train,
-                 init_lanes=init_lanes)
+    return Train(config=config, networks=networks, init=init, step=step, train=train, init_lanes=init_lanes,
+                 start_lanes=start_lanes)
