@@ -55,3 +55,12 @@ def init_runner(config: PPOConfig, networks: Networks, key: jax.Array) -> Runner
     zero = jnp.zeros((), jnp.int32)
     return Runner(params=params, opt_state=make_optimizer(config).init(params), train_iterations=zero,
                   train_steps=zero, score_steps=zero, gradient_steps=zero)
+
+
+def runners_from_params(config: PPOConfig, params: dict) -> Runner:
+    """Host function: learners [L] that start from `params` (leading lane axis; a checkpoint's,
+    to fine-tune), with fresh optimiser states (one jitted program) and counters at 0. The
+    params are kept as given, arrays and shardings, not copied through a jit."""
+    zero = jnp.zeros((int(jax.tree.leaves(params)[0].shape[0]),), jnp.int32)
+    return Runner(params=params, opt_state=jax.jit(jax.vmap(make_optimizer(config).init))(params),
+                  train_iterations=zero, train_steps=zero, score_steps=zero, gradient_steps=zero)
