@@ -261,7 +261,8 @@ def finetune(spec: FinetuneSpec, levels: LevelSet, run_dir: str | Path, *, resum
     return start_or_resume(run_dir, program, hook, record=info, run_info=run_info, resume=resume,
                            level_files={LEVELS_FILE: levels}, label="finetune", notes=levels.notes,
                            progress=progress, stop_after_chunks=stop_after_chunks, console=console,
-                           tensorboard=tensorboard)
+                           tensorboard=tensorboard,
+                           checkpoint_every_s=get_preset(spec.preset).checkpoint_every_s)
 
 
 def load_run(run_dir: str | Path) -> tuple[FinetuneSpec, LevelSet]:

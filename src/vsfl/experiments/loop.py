@@ -44,10 +44,6 @@ from vsfl.ppo.train import Train, TrainState
 from vsfl.progress import training_progress
 
 METRICS_FILE = "metrics.jsonl"
-CHECKPOINT_EVERY_S = 30.0
-"""Seconds between the checkpoints of `vsfl train` and `vsfl finetune` (`run_loop`'s
-`checkpoint_every_s`): one orbax save with its manifest takes ~0.3 s on the 2-core machine,
-~9% of a cpu-preset chunk when written after every chunk."""
 RUN_FILE = "run.json"
 COUNTERS = ("train_iterations", "train_steps", "score_steps", "gradient_steps")
 """Runner counters added to every metric line as `charts/<name>`."""

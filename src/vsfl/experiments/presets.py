@@ -48,6 +48,8 @@ class Preset:
     finetune_steps: int
     eval_episodes: int
     eval_every: int
+    checkpoint_every_s: float = 30.0
+    """Seconds between checkpoints (`run_loop`'s `checkpoint_every_s`; 0: after every chunk)."""
 
     def ppo_config(self, **changes: Any) -> PPOConfig:
         """Table C.1 with this preset's sizes, then `changes` (None values ignored)."""
@@ -79,6 +81,7 @@ PRESETS: dict[str, Preset] = {
         finetune_steps=8 * 32 * 4,
         eval_episodes=2,
         eval_every=2,
+        checkpoint_every_s=0.0,  # tests of resumes and damaged checkpoints need one per chunk
     ),
     "cpu": Preset(
         name="cpu",

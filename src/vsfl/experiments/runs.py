@@ -20,7 +20,6 @@ import jax
 from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
 from vsfl.experiments.loop import (
-    CHECKPOINT_EVERY_S,
     RUN_FILE,
     Program,
     check_run_folder,
@@ -80,7 +79,8 @@ class EvalHook:
 def start_or_resume(run_dir: str | Path, program: Program, hook: EvalHook | None, *, record: dict, run_info: dict,
                     resume: bool = False, level_files: Mapping[str, LevelSet] | None = None, label: str = "train",
                     notes: Sequence[str] = (), progress: bool = True, stop_after_chunks: int | None = None,
-                    console=None, tensorboard: bool = False, restart: bool = False) -> tuple[TrainState, bool]:
+                    console=None, tensorboard: bool = False, restart: bool = False,
+                    checkpoint_every_s: float = 0.0) -> tuple[TrainState, bool]:
     """Run `program` in `run_dir` afresh or (`resume`) from its latest checkpoint, with `hook`
     as the evaluation (None: none) and `--tensorboard` event files when asked; returns
     (final state with a lane axis, finished).
@@ -88,7 +88,8 @@ def start_or_resume(run_dir: str | Path, program: Program, hook: EvalHook | None
     A fresh run refuses a folder that holds a checkpoint, or any file unless `restart` (the same
     run killed before its first checkpoint), then writes `record` to run.json and each LevelSet
     of `level_files` (file name -> set) into the folder. `run_info` goes into every checkpoint;
-    `notes` are printed as "note: ..." lines on `console` first."""
+    `notes` are printed as "note: ..." lines on `console` first. `checkpoint_every_s`: the
+    loop's checkpoint cadence (the preset's, `Preset.checkpoint_every_s`)."""
     run_dir = Path(run_dir)
     check_run_folder(run_dir)
     if console is not None:
@@ -106,7 +107,7 @@ def start_or_resume(run_dir: str | Path, program: Program, hook: EvalHook | None
             write_levels(run_dir / name, levels)
     try:
         return run_loop(program, run_dir, resume=resume, run_info=run_info, on_chunk=on_chunk, progress=progress,
-                        checkpoint_every_s=CHECKPOINT_EVERY_S, stop_after_chunks=stop_after_chunks, label=label,
+                        checkpoint_every_s=checkpoint_every_s, stop_after_chunks=stop_after_chunks, label=label,
                         extra_logs=(ev.EVAL_FILE,), note=console_note(console),
                         on_resume=None if hook is None else (lambda step: setattr(hook, "last", step)))
     finally:

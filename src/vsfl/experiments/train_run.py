@@ -182,7 +182,8 @@ def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume
     return start_or_resume(run_dir, program, hook, record=info, run_info=_run_info(spec), resume=resume,
                            level_files=None if pool is None else {POOL_SNAPSHOT: pool}, notes=notes,
                            progress=progress, stop_after_chunks=stop_after_chunks, console=console,
-                           tensorboard=tensorboard, restart=restart)
+                           tensorboard=tensorboard, restart=restart,
+                           checkpoint_every_s=get_preset(spec.preset).checkpoint_every_s)
 
 
 def _run_info(spec: TrainSpec) -> dict:
