@@ -3,7 +3,7 @@
 
 import pytest
 
-from vsfl.experiments.parity import compare, compare_cases
+from vsfl.bench.parity import compare, compare_cases
 from vsfl.experiments.solve import candidate_plans
 from vsfl.game.builtin import iphyre_fast_games, template
 from vsfl.generators import sample_levels

@@ -1,7 +1,7 @@
 """The `vsfl bench train` table: ratios, the FLOP-rate fraction and the targets from hand-made
 figures (the timings themselves belong to the benchmark, never to a test)."""
 
-from vsfl.ppo.speed import format_report
+from vsfl.bench.train import format_report
 
 RESULTS = {
     "ours": {"rollout_steps_per_s": 26_000.0, "update_s": 8.0, "update_flops": 640e9, "update_gflops_per_s": 80.0,

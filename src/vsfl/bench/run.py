@@ -8,7 +8,7 @@ stable-baselines3, all measured in one process, one after the other.
 2. Its updates alone: the same PPO update (same config and KL stop, the seeds vmapped as in the
    run) on a real rollout's batch, timed over `update_repeats` calls after a compile; the
    median times the run's training iterations is what the run's updates cost.
-3. The reference: SB3 PPO with the same sizes and hyperparameters (`vsfl.ppo.baseline`) on
+3. The reference: SB3 PPO with the same sizes and hyperparameters (`vsfl.bench.sb3_iphyre`) on
    vsfl's own batched env with a fresh DR level at every reset (`vsfl.bench.sb3_env`), torch on
    every core, `sb3_steps` agent-steps after a one-iteration warm-up, without evaluation.
 
@@ -27,8 +27,8 @@ from pathlib import Path
 
 import jax
 
+from vsfl.bench.train import machine, machine_load, timed
 from vsfl.experiments.timing import read_timing
-from vsfl.ppo.speed import machine, machine_load, timed
 
 TARGETS = {"run_over_updates": 1.5, "evaluation_share": 0.10, "over_sb3": 1.5}
 
@@ -88,7 +88,7 @@ def measure_sb3(config, steps: int, log: Callable[[str], None]) -> dict:
     """SB3 PPO at `config`'s sizes on vsfl's batched DR env: agent-steps/s over `steps` steps
     after one warm-up iteration."""
     from vsfl.bench.sb3_env import make_vec_env
-    from vsfl.ppo.baseline import make_baseline
+    from vsfl.bench.sb3_iphyre import make_baseline
 
     model, timers = make_baseline(config, vec=make_vec_env(config.num_envs, config.env_params()))
     log(f"reference: SB3 PPO, {config.num_envs} x {config.num_steps}, {config.update_epochs} epochs, "

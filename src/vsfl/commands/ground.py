@@ -8,15 +8,11 @@ suite name, or GENERATOR:N[:SEED] (see `vsfl.grounding.pools`). Writes DIR/summa
 pool DIR/<pool>.levels.json and DIR/<pool>.histogram.png, with several pools the §5.1
 comparison (DIR/comparison.json, .md, DIR/histogram.png), with --tsne DIR/tsne.png; prints the
 comparison table. A rerun with the same arguments resumes from the per-pool checkpoints.
-
-    vsfl bench ground [--levels 1000] [--rollouts 500]
-
-times grounding a random-generator pool and projects the time for 10,000 levels x 500.
+(`vsfl bench ground`, the grounding speed, is in `vsfl.commands.bench`.)
 """
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Annotated
 
@@ -176,34 +172,7 @@ def ground(
     )
 
 
-def bench_ground(
-    levels: Annotated[int, typer.Option(min=1, help="Random-generator levels in the pool.")] = 1000,
-    rollouts: Annotated[int, typer.Option(min=1, help="Episodes per level.")] = 500,
-    lanes: Annotated[int, typer.Option(min=1, help="Episodes in flight per device.")] = 2048,
-    seed: Annotated[int, typer.Option()] = 0,
-    json_out: Annotated[Path | None, typer.Option("--json", help="Also write the figures to this JSON file.")] = None,
-) -> None:
-    """Grounding speed: levels x rollouts, seconds, episodes/s, and the projected time for
-    10,000 levels x 500 rollouts (target: 10 minutes)."""
-    from rich.console import Console
-
-    from vsfl.grounding.bench import bench_grounding
-
-    console = Console()
-    with _progress(console) as progress:
-        advance = _progress_factory(progress)("random-policy rollouts", levels * rollouts, "episodes")
-        result = bench_grounding(levels, rollouts, seed=seed, lanes_per_device=lanes, progress=advance)
-    for line in result.lines():
-        console.print(line)
-    if json_out:
-        json_out.write_text(json.dumps(result.to_json(), indent=2) + "\n")
-
-
 def register(app: typer.Typer) -> None:
     app.command("ground")(ground)
     simulation_only("ground")
 
-
-def register_bench(bench_app: typer.Typer) -> None:
-    bench_app.command("ground")(bench_ground)
-    simulation_only("bench ground")

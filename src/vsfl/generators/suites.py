@@ -1,18 +1,19 @@
-"""Frozen test suites: JSON files inside the package, their loader and the command that remakes them.
+"""Frozen test suites: JSON files inside the package, their reader and writer (`vsfl suites
+--regenerate` remakes them, `vsfl.commands.suites`).
 
 A suite file ``vsfl/data/suites/<suite>.json`` is one JSON object::
 
     {"format": "vsfl-suite/1",
      "suite": "procedural-shift",
      "description": "one paragraph",
-     "made_by": {"command": "python -m vsfl.generators.suites --regenerate procedural", ...},
+     "made_by": {"command": "vsfl suites --regenerate procedural", ...},
      "levels": [{"name": "procedural-shift-000",
                  "level": {I-PHYRE config dict: block, ball, eli, dynamic},
                  "hash": "Level.stable_hash()",
                  ...extra per-level fields (handmade: rationale, plan, checks)}, ...]}
 
 Known suites: procedural-shift and procedural-rotate (Appendix B, remade by
-``python -m vsfl.generators.suites --regenerate procedural``), handmade (15 adversarial levels
+``vsfl suites --regenerate procedural``), handmade (15 adversarial levels
 with a solving plan each, ``--regenerate handmade``), and vlm-shift / vlm-rotate (made by the
 VLM pipeline, `vsfl.generators.vlm`, with `write_suite`), and dr-fresh (200 fresh draws of the
 ``random`` generator that DR trains on, seed `DR_FRESH_SEED`: the in-distribution set,
@@ -23,11 +24,9 @@ loadable too, except the ``<suite>.headroom.json`` files beside the suites
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
-import sys
 import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from importlib import resources
@@ -38,9 +37,9 @@ from vsfl.errors import UserError
 from vsfl.game.level import InvalidLevel, Level, LevelFormatError
 
 SUITE_FORMAT = "vsfl-suite/1"
-REGENERATE_PROCEDURAL = "python -m vsfl.generators.suites --regenerate procedural"
-REGENERATE_HANDMADE = "python -m vsfl.generators.suites --regenerate handmade"
-REGENERATE_DR_FRESH = "python -m vsfl.generators.suites --regenerate dr-fresh"
+REGENERATE_PROCEDURAL = "vsfl suites --regenerate procedural"
+REGENERATE_HANDMADE = "vsfl suites --regenerate handmade"
+REGENERATE_DR_FRESH = "vsfl suites --regenerate dr-fresh"
 
 KNOWN_SUITES: dict[str, str] = {
     "procedural-shift": REGENERATE_PROCEDURAL,
@@ -250,23 +249,6 @@ def procedural_entries(suite: str, count: int = PROCEDURAL_COUNT) -> list[dict[s
     return entries
 
 
-def regenerate_procedural(directory: Path | None = None, count: int = PROCEDURAL_COUNT) -> list[Path]:
-    """Write procedural-shift and procedural-rotate (`count` levels each). Returns the paths."""
-    import jax
-
-    import vsfl
-
-    paths = []
-    for suite, seed in PROCEDURAL_SEEDS.items():
-        made_by = {"command": REGENERATE_PROCEDURAL, "generator": suite, "seed": seed, "count": count,
-                   "keys": "level i = generator(jax.random.fold_in(jax.random.key(seed), i))",
-                   "rounding": f"coordinates rounded to {COORDINATE_DECIMALS} decimals",
-                   "vsfl_version": getattr(vsfl, "__version__", "unknown"), "jax_version": jax.__version__}
-        paths.append(write_suite(suite, PROCEDURAL_DESCRIPTIONS[suite], made_by, procedural_entries(suite, count),
-                                 directory))
-    return paths
-
-
 # --------------------------------------------------------------------------- dr-fresh
 DR_FRESH_DESCRIPTION = (
     "Fresh domain-randomisation levels: 200 draws of the 'random' generator (thesis §5.1: each object "
@@ -286,82 +268,7 @@ def dr_fresh_entries(count: int = DR_FRESH_COUNT) -> list[dict[str, Any]]:
             for i, level in enumerate(sample_levels(DR_FRESH_GENERATOR, DR_FRESH_SEED, count))]
 
 
-def regenerate_dr_fresh(directory: Path | None = None, count: int = DR_FRESH_COUNT) -> Path:
-    """Write dr-fresh (`count` levels). Returns the path."""
-    import jax
-
-    import vsfl
-
-    made_by = {"command": REGENERATE_DR_FRESH, "generator": DR_FRESH_GENERATOR, "seed": DR_FRESH_SEED,
-               "count": count, "keys": "level i = generator(jax.random.fold_in(jax.random.key(seed), i))",
-               "rounding": f"coordinates rounded to {COORDINATE_DECIMALS} decimals",
-               "vsfl_version": getattr(vsfl, "__version__", "unknown"), "jax_version": jax.__version__}
-    return write_suite("dr-fresh", DR_FRESH_DESCRIPTION, made_by, dr_fresh_entries(count), directory)
-
-
 VLM_SUITE_DESCRIPTIONS = {
     "vlm-shift": "VLM-generated Shift (§4.4): the VLM asked to make new levels by shifting the example's blocks",
     "vlm-rotate": "VLM-generated Rotate (§4.4): the VLM asked to make new levels by rotating the example's blocks",
 }
-
-
-def suite_from_pool(name: str, pool_path: Path, directory: Path | None = None) -> Path:
-    """Freeze the accepted levels of a VLM pool file as suite `name` (levels that the fast
-    backend cannot run are kept: evaluation skips them with a note). `made_by` records the
-    generation settings from the pool's records and the command that regenerates the pool."""
-    from vsfl.generators.vlm.pool import iter_records
-
-    records = [r for r in iter_records(pool_path) if r.get("status") == "accepted" and r.get("level")]
-    if not records:
-        raise UserError(f"{pool_path}: no accepted levels to freeze")
-    first = records[0]
-    variant = first.get("variant")
-    seed_hint = {"vlm-shift": 11, "vlm-rotate": 12}.get(name, 0)  # the seeds the shipped suites were made with
-    made_by = {
-        "command": (f"vsfl generate --generator vlm --template {variant} -n {len(records)} --seed {seed_hint} "
-                    f"--servers 2 -o src/vsfl/data/pools/{name}.jsonl && python -m vsfl.generators.suites "
-                    f"--from-pool {name} src/vsfl/data/pools/{name}.jsonl"),
-        "pool": str(Path(pool_path).name),
-        **{k: first.get(k) for k in ("generator", "variant", "model", "structured", "temperature", "max_tokens",
-                                     "example_name", "example_hash", "sampling", "constraints")},
-        "images_sent": sum(int(r.get("images_sent") or 0) for r in records),
-    }
-    entries = [{"name": f"{name}-{i:03d}", "level": Level.from_dict(r["level"]), "pool_attempt": r.get("attempt")}
-               for i, r in enumerate(records)]
-    return write_suite(name, VLM_SUITE_DESCRIPTIONS.get(name, f"levels of pool {pool_path}"), made_by, entries,
-                       directory)
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m vsfl.generators.suites --regenerate procedural|handmade|dr-fresh|all [--out-dir DIR]`` or
-    ``--from-pool NAME POOL.jsonl`` (freeze a VLM pool as a suite)."""
-    parser = argparse.ArgumentParser(prog="python -m vsfl.generators.suites", description=__doc__.splitlines()[0])
-    group = parser.add_mutually_exclusive_group(required=True)
-    group.add_argument("--regenerate", choices=["procedural", "handmade", "dr-fresh", "all"])
-    group.add_argument("--from-pool", nargs=2, metavar=("NAME", "POOL"), help="freeze a VLM pool file as suite NAME")
-    parser.add_argument("--out-dir", type=Path, default=None, help="write here instead of the package folder")
-    parser.add_argument("--count", type=int, default=PROCEDURAL_COUNT, help="levels per procedural suite")
-    args = parser.parse_args(argv)
-    try:
-        paths = []
-        if args.from_pool:
-            name, pool = args.from_pool
-            paths.append(suite_from_pool(name, Path(pool), args.out_dir))
-        if args.regenerate in ("procedural", "all"):
-            paths += regenerate_procedural(args.out_dir, args.count)
-        if args.regenerate in ("handmade", "all"):
-            from vsfl.generators.handmade import regenerate_handmade
-
-            paths.append(regenerate_handmade(args.out_dir))
-        if args.regenerate in ("dr-fresh", "all"):
-            paths.append(regenerate_dr_fresh(args.out_dir))
-    except UserError as exc:
-        print(f"vsfl: error: {exc}", file=sys.stderr)
-        return 2
-    for path in paths:
-        print(f"wrote {path}")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

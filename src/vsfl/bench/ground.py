@@ -1,4 +1,4 @@
-"""`vsfl bench ground` / `benchmarks/grounding_speed.py`: how fast the random policy grounds a
+"""`vsfl bench ground`: how fast the random policy grounds a
 pool, and the projected time for the thesis-scale target (10,000 levels x 500 rollouts).
 
 The pool is `n_levels` levels of the §5.1 random generator (random variations of the
@@ -117,3 +117,19 @@ def bench_grounding(
         load_average=load,
         cpu_seconds=time.process_time() - cpu_start,
     )
+
+
+def check_early_stopping(n_levels: int, rollouts: int = TARGET_ROLLOUTS, seed: int = 0,
+                         lanes_per_device: int = 2048) -> int:
+    """How many of the first `n_levels` benchmark levels get a different success count from
+    the early-stopped grounding than from full 15 s rollouts on the training env (0 when the
+    early stopping changes no outcome)."""
+    import numpy as np
+
+    from vsfl.game.level_arrays import stack
+    from vsfl.grounding.reference import full_length_solved
+
+    levels = sample_levels("random", seed, n_levels)
+    early = random_policy_success(levels, rollouts=rollouts, seed=seed, lanes_per_device=lanes_per_device)
+    full = full_length_solved(stack(levels), rollouts, seed).sum(axis=1)
+    return int(np.sum(early.successes != full))

@@ -1,5 +1,5 @@
 """Training-speed measurements of vsfl's PPO, per phase (`vsfl bench train`,
-benchmarks/train_speed.py). Timings are medians over repeats after a warm-up (compile) call.
+`vsfl.commands.bench`). Timings are medians over repeats after a warm-up (compile) call.
 
 - rollout: `play` at Table C.1 size (64 envs x 256 steps) on the template: simulate + act,
   values and log-probs included;
@@ -177,7 +177,7 @@ def run_bench_train(config: PPOConfig | None = None, repeats: int = 3, baseline_
 
 
 def measure_baseline_lazily(config, iterations, processes, log):
-    from vsfl.ppo.baseline import measure_baseline
+    from vsfl.bench.sb3_iphyre import measure_baseline
 
     return measure_baseline(config, iterations=iterations, processes=processes, log=log)
 
