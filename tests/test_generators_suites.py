@@ -132,13 +132,18 @@ def test_write_suite_round_trip_and_listing(monkeypatch, tmp_path):
 
 
 def test_regenerate_command_writes_dr_fresh_as_shipped(tmp_path):
-    assert S.main(["--regenerate", "dr-fresh", "--out-dir", str(tmp_path)]) == 0
+    from vsfl.commands.suites import remake
+
+    assert remake("dr-fresh", None, tmp_path) == [tmp_path / "dr-fresh.json"]
     assert (tmp_path / "dr-fresh.json").read_text() == S.suite_path("dr-fresh").read_text().replace(
         S.read_suite("dr-fresh")["made_by"]["jax_version"], __import__("jax").__version__)
 
 
 def test_regenerate_command_writes_loadable_procedural_suites(tmp_path):
-    assert S.main(["--regenerate", "procedural", "--out-dir", str(tmp_path), "--count", "5"]) == 0
+    from tests import cli_inprocess
+
+    result = cli_inprocess.run("suites", "--regenerate", "procedural", "--out-dir", tmp_path, "--count", 5)
+    assert result.code == 0 and f"wrote {tmp_path / 'procedural-rotate.json'}" in result.stdout, result.stderr
     data = json.loads((tmp_path / "procedural-rotate.json").read_text())
     assert len(data["levels"]) == 5
     # the first 5 of a 5-level file are the first 5 of the shipped 100-level file

@@ -26,19 +26,8 @@ from vsfl.generators.registry import (
     sample_arrays,
     sample_levels,
 )
+from vsfl.generators.suites import SuiteInfo, list_suites, load_suite, read_suite, suite_levels, write_suite
 from vsfl.generators.template import Generator, make_template_generator, template_arrays
-
-_SUITE_NAMES = ("SuiteInfo", "list_suites", "load_suite", "read_suite", "suite_levels", "write_suite")
-
-
-def __getattr__(name: str):
-    # Lazy, so that `python -m vsfl.generators.suites` does not import that module twice.
-    if name in _SUITE_NAMES:
-        from vsfl.generators import suites
-
-        return getattr(suites, name)
-    raise AttributeError(f"module 'vsfl.generators' has no attribute {name!r}")
-
 
 __all__ = [
     "GENERATOR_FACTORIES",

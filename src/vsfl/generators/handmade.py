@@ -4,7 +4,7 @@ policy trained on the template and its variations.
 Each design breaks one habit a template-trained policy may have learnt: "click the stopper
 first, then the ramp at about 3 s, when the ball is over the hole between the two floors";
 "action 1 is the ramp, action 2 the stopper"; "two clicks"; "the ball rolls right"; "a visible
-hole is the exit". Every design has a one-line rationale; `regenerate_handmade` finds a solving
+hole is the exit". Every design has a one-line rationale; `vsfl suites --regenerate handmade` finds a solving
 click plan for each by exhaustive search on the pymunk reference backend
 (`vsfl.generators.plan_search`), confirms it on the JAX game, confirms that doing nothing fails
 on both, and measures `template_habit_share`: the share of the click sequences that solve the
@@ -18,13 +18,11 @@ not a measured failure of a trained policy.
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 from typing import Any
 
 from vsfl.game.builtin import template
 from vsfl.game.level import Level
 from vsfl.generators.plan_search import (
-    DECISION_S,
     candidate_plans,
     play_plan,
     play_plans_jax,
@@ -221,35 +219,3 @@ def solve_design(design: Design, habits: list[list[tuple[float, int]]]) -> dict[
         "solving_share": None if share is None else round(share, 6),
         "template_habit_share": round(habit_share(level, habits), 6),
     }
-
-
-def regenerate_handmade(directory: Path | None = None) -> Path:
-    """Search every design and write the handmade suite file. Returns its path. Minutes."""
-    import jax
-
-    import vsfl
-    from vsfl.generators.suites import REGENERATE_HANDMADE, write_suite
-    from vsfl.progress import progress_bar
-
-    entries = []
-    with progress_bar(field=None, remaining=False) as bar:
-        task = bar.add_task("template habits", total=len(DESIGNS) + 1)
-        habits = template_habits()
-        bar.advance(task)
-        for design in DESIGNS:
-            bar.update(task, description=design.name)
-            entries.append(solve_design(design, habits))
-            bar.advance(task)
-    made_by = {
-        "command": REGENERATE_HANDMADE,
-        "plan_format": "[time_s, block_index]: at physics frame round(time_s * 60) the centre of blocks[block_index] "
-        "is clicked, before that frame is stepped",
-        "search": f"fewest clicks first (1..{MAX_CLICKS}), distinct eliminable blocks, strictly increasing decision "
-        f"times on the policy's {DECISION_S:g} s grid, earliest times first; first plan that solves on the pymunk "
-        "backend and on the JAX game",
-        "solving_share": "share of all grid plans with min_clicks clicks that solve on pymunk (null for 3 clicks)",
-        "template_habit_share": f"share of the {len(habits)} two-click action sequences that solve the template "
-        "which also solve this level (pymunk)",
-        "vsfl_version": vsfl.__version__, "jax_version": jax.__version__,
-    }
-    return write_suite("handmade", DESCRIPTION, made_by, entries, directory)
