@@ -21,8 +21,8 @@ Both only take effect if JAX has not yet initialised its backend.
 
 3. `enable_compilation_cache()` (`configure_xla(compilation_cache=True)`, as the command line does) keeps
    JAX's persistent compilation cache in `$VSFL_CACHE_DIR/jax` (else `~/.cache/vsfl/jax`), so
-   a rerun of the same run compiles almost nothing: a cpu-preset training run's start-up fell
-   from ~23 s to ~8 s on the 2-core machine. `VSFL_JAX_CACHE=off` turns it off (the tests do);
+   a rerun of the same run compiles almost nothing (start-up times:
+   benchmarks/RESULTS.md, "A whole run against its updates and SB3"). `VSFL_JAX_CACHE=off` turns it off (the tests do);
    a user's own `JAX_COMPILATION_CACHE_DIR` wins. The folder can be deleted at any time.
 """
 

@@ -59,10 +59,10 @@ def _take(levels: LevelArrays, index: np.ndarray) -> LevelArrays:
 
 def default_devices() -> int:
     """Devices an evaluation is sharded over by default: every local accelerator, but one CPU
-    device. On the 2-core machine one jitted program (whose simulator and network kernels use
-    both cores) evaluated the default sets in 2.25 s against 2.62 s pmapped over the two host
-    devices, and its compiled program, unlike the pmapped one, is kept by JAX's persistent
-    compilation cache."""
+    device: on the 2-core machine one jitted program (whose simulator and network kernels use
+    both cores) evaluated faster than the same work pmapped over the two host devices, and its
+    compiled program, unlike the pmapped one, is kept by JAX's persistent compilation cache
+    (benchmarks/RESULTS.md, "A whole run against its updates and SB3")."""
     return 1 if jax.default_backend() == "cpu" else jax.local_device_count()
 
 

@@ -13,9 +13,9 @@ iterations (~0.8 M steps). `cpu` keeps every ratio that defines a method and shr
 per iteration, 4 update epochs instead of 30, an SFL / V-SFL evaluation of 256 levels for two
 full episodes each (76 decisions) instead of 1000 levels x 128 decisions, SFL's top K = 32 of
 them with half of the 32 envs given a top-K level (the thesis' 32 of 64), a PLR buffer of 256,
-and 10 evaluation episodes per level every 50 iterations (~205k steps per seed: an evaluation
-of the default sets costs ~2.3 s for 3 seeds, about 4 iterations' time, so this keeps it under
-10% of a run). `tiny` is for tests only.
+and 10 evaluation episodes per level every 50 iterations (~205k steps per seed: an evaluation of
+the default sets costs about as much as 4 iterations, so this keeps it under 10% of a run,
+benchmarks/RESULTS.md). `tiny` is for tests only.
 
 A preset never changes what a method *is*: replay probability, staleness, temperature, alpha,
 rho and the re-evaluation interval I = 10 stay at their thesis values in `cpu` and `paper`.

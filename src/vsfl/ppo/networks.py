@@ -23,13 +23,13 @@ variable `VSFL_NETWORK_KERNEL` when that is "auto"):
 - "native" (`vsfl.ppo.native`): C++ custom calls for the CPU, forward and backward, that skip the
   absent object rows and, in training, encode each distinct row of a minibatch once (blocks are
   static, so rows repeat). "auto" picks it on the CPU when it builds and the encoder widths are
-  the default (32, 16, 8, 16). It makes the update's gradient step ~2x faster
-  (benchmarks/RESULTS.md).
+  the default (32, 16, 8, 16). It makes the update's gradient step faster
+  (benchmarks/RESULTS.md, `vsfl bench train`).
 - "xla": jnp operations. On batches of `ROW_BY_ROW_MIN_SAMPLES` samples or more (the update's
   minibatches) the encoders are applied row by row (12 products [B, 9] @ [9, 32], 7 of
   [B, 2] @ [2, 8]) instead of as one product over [B x 12, 9]: XLA:CPU runs that form of the PPO
-  gradient step ~20-25% faster; on the rollout's small batches it gains nothing and compiles
-  ~1 s slower, so there the single product is kept.
+  gradient step faster; on the rollout's small batches it gains nothing and compiles slower,
+  so there the single product is kept.
 
 Every form computes the same function (to float32 rounding) from the same parameters, which keep
 flax `Dense`'s names, shapes and initialisation, so checkpoints do not depend on the kernel.
@@ -150,7 +150,7 @@ narrow_affine.defvjp(_narrow_affine_fwd, _narrow_affine_bwd)
 def hidden_affine(x: jnp.ndarray, kernel: jnp.ndarray, bias: jnp.ndarray) -> jnp.ndarray:
     """x [..., in] @ kernel [in, out] + bias [out] with its weight gradients from the native kernel
     (`native.dense_grads`, out a multiple of 16): the same function and gradients as flax's Dense,
-    ~1.5x faster to differentiate over a minibatch on the CPU (benchmarks/RESULTS.md)."""
+    faster to differentiate over a minibatch on the CPU (benchmarks/RESULTS.md)."""
     return jnp.dot(x, kernel) + bias
 
 

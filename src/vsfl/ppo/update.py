@@ -60,8 +60,8 @@ def shuffled_indices(key: jax.Array, n: int) -> jnp.ndarray:
     """A random permutation of range(n) (n < 2**31): the indices in the order of a keyed bijective
     hash of them (two MurmurHash3 finaliser rounds around two random 32-bit keys). The hashes are
     distinct, so one plain sort of them, inverted back to indices, is a permutation; XLA:CPU sorts
-    one uint32 array ~3x faster than it argsorts random keys (1.0 vs 3.2 ms at n = 16,384, which
-    the update does once per epoch)."""
+    one uint32 array faster than it argsorts random keys, which the update does once per epoch
+    (benchmarks/RESULTS.md)."""
     k = jax.random.bits(key, (2,), jnp.uint32)
     hashed = _fmix32(_fmix32(jnp.arange(n, dtype=jnp.uint32) ^ k[0]) ^ k[1])
     return (_unfmix32(_unfmix32(jnp.sort(hashed)) ^ k[1]) ^ k[0]).astype(jnp.int32)

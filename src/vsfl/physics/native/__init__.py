@@ -6,7 +6,8 @@
 - "native": an XLA FFI custom call for the CPU, C++ with GCC vector extensions, that runs each
   group of scenes (four SIMD vectors, whose solver dependency chains overlap: 64 scenes with
   AVX-512) through all its frames with its state in L1, and finishes balls at rest in closed
-  form (same bits). It is ~9x faster than the XLA kernel on the CPU (benchmarks/RESULTS.md).
+  form (same bits). It is several times faster than the XLA kernel on the CPU (figures:
+  benchmarks/RESULTS.md, `vsfl bench sim`).
 
 `jax_sim` picks "native" on the CPU when this module can build it (`available()`), else "xla";
 `PhysicsParams.kernel` or the environment variable `VSFL_PHYSICS_KERNEL` (auto, xla, native)

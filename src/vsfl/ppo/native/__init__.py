@@ -12,19 +12,19 @@ encoder 2 -> 8 -> 16 over the 7 action rows, in slot order) two ways:
   ~30,000 present object rows but only ~450 distinct ones on the template, ~3,100 under DR), on
   blocks of 16 distinct rows with one row per vector lane, pool each sample's features from the
   rows' encodings, and run on XLA's intra-op thread pool. The same function as encoding every
-  row; the update's gradient step is ~1.3x faster with the per-row kernel than with XLA, and the
-  update ~14% (template) or ~6% (DR) faster again with the distinct rows (benchmarks/RESULTS.md).
+  row; the update's gradient step is faster with the per-row kernel than with XLA, and faster
+  again with the distinct rows (figures: benchmarks/RESULTS.md).
 
 For training, `dense_grads` computes a dense layer's weight gradients (x^T g and the column sums
-of g) in one call, ~1.5x faster than XLA:CPU's x^T g over a minibatch of 4,096 samples
+of g) in one call, faster than XLA:CPU's x^T g over a minibatch of 4,096 samples
 (`vsfl.ppo.networks.hidden_affine` uses it for MLP layers without tanh), and `tanh_dense_bwd` the
 whole backward of a tanh layer (`networks.tanh_affine`, the default MLP layers): the
 pre-activation gradient g (1 - y^2) is formed per block of samples in cache and feeds the weight
-gradients and the input gradient (g (1 - y^2)) @ kernel^T, ~2-5% faster per update than XLA's
-input-gradient product and tanh-derivative pass with `dense_grads`.
+gradients and the input gradient (g (1 - y^2)) @ kernel^T, a little faster per update than
+XLA's input-gradient product and tanh-derivative pass with `dense_grads` (benchmarks/RESULTS.md).
 
 For acting, `tower_forward` computes a whole tower (encoders, MLP, head) in one call, forward
-only; ~1.8x faster than XLA at the rollout's batch of 64 (benchmarks/RESULTS.md).
+only; faster than XLA at the rollout's batch of 64 (benchmarks/RESULTS.md).
 
 The native kernel has the default encoder widths (32, 16, 8, 16) compiled in; other widths use
 "xla". Both functions compose with jit and any nesting of vmap (one set of weights per vmapped
