@@ -73,3 +73,23 @@ def test_batched_dr_env_restarts_finished_episodes_on_fresh_levels():
         done_seen |= done
         state = state_next
     assert done_seen.all()  # every episode ends within the 15 s limit
+
+
+@pytest.mark.slow
+def test_bench_run_command_times_a_whole_run_and_its_updates(tmp_path):
+    from tests import cli_inprocess
+
+    out = tmp_path / "bench.json"
+    result = cli_inprocess.run("bench", "run", "--method", "dr", "--steps", 4096, "--seeds", 1, "--skip-baseline",
+                               "--update-repeats", 1, "--keep", tmp_path / "run", "--json", out)
+    assert result.code == 0, result.stderr
+    data = __import__("json").loads(out.read_text())
+    run = data["run"]
+    assert run["finished"] and run["train_steps"] == 4096 and run["train_iterations"] == 1
+    assert run["timing"]["counts"]["first_chunk"] == 1 and run["timing"]["counts"]["checkpoints"] == 1
+    assert data["updates"]["iterations"] == 1 and data["updates"]["per_iteration_s"] > 0
+    f = data["figures"]
+    assert f["run_over_updates"] == pytest.approx(run["wall_s"] / data["updates"]["total_s"])
+    assert "over_sb3" not in f and "sb3" not in data
+    assert (tmp_path / "run" / "timing.json").is_file()
+    assert "whole run vs its PPO updates alone" in result.stdout
