@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+from tests.native_required import skip_unless_built
 
 from vsfl.physics import native
 
@@ -16,7 +17,7 @@ def run_cli(*args):
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not native.available(), reason="the native kernel cannot be built here")
+@skip_unless_built(native, "the native physics kernel")
 def test_bench_sim_measures_both_kernels_and_the_references(tmp_path):
     out = tmp_path / "sim.json"
     result = run_cli("bench", "sim", "--batches", "2,64", "--repeats", "1", "--reference-seconds", "0.5",

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tests.native_required import skip_unless_built
 
 from vsfl import native_build
 from vsfl.game import env as E
@@ -14,7 +15,7 @@ from vsfl.game.level_arrays import stack
 from vsfl.generators.random_offsets import make_random_generator
 from vsfl.physics import jax_sim, native
 
-pytestmark = pytest.mark.skipif(not native.available(), reason="the native kernel cannot be built here")
+pytestmark = skip_unless_built(native, "the native physics kernel")
 
 CHUNK = 24  # one decision of the env
 

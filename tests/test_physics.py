@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tests.native_required import built_or_skip
 
 from vsfl import constants as C
 from vsfl.game.level import Level
@@ -19,8 +20,8 @@ G = C.GRAVITY[1]
 @pytest.fixture(autouse=True, params=["xla", "native"])
 def kernel(request, monkeypatch):
     """Every test here runs on both implementations of the frames (jax_sim's module docstring)."""
-    if request.param == "native" and not native.available():
-        pytest.skip("the native kernel cannot be built here (no C++ compiler)")
+    if request.param == "native":
+        built_or_skip(native, "the native physics kernel")
     monkeypatch.setenv(jax_sim.KERNEL_ENV, request.param)
     return request.param
 

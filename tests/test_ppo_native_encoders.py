@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tests.native_required import skip_unless_built
 
 from vsfl import native_build
 from vsfl.constants import MAX_OBJECTS, OBJECT_FEATURES, OBSERVATION_SIZE
@@ -20,7 +21,7 @@ from vsfl.ppo import native
 from vsfl.ppo import networks as nw
 from vsfl.ppo.config import PPOConfig
 
-pytestmark = pytest.mark.skipif(not native.available(), reason="the native network kernel cannot be built here")
+pytestmark = skip_unless_built(native, "the native network kernel")
 
 SHAPES = [(9, 32), (32,), (32, 16), (16,), (2, 8), (8,), (8, 16), (16,)]
 

@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from tests.native_required import built_or_skip
 
 from vsfl.constants import MAX_OBJECTS, NUM_ACTIONS, OBJECT_FEATURES, OBSERVATION_SIZE
 from vsfl.ppo import native
@@ -25,8 +26,8 @@ NETWORKS = KERNEL_NETWORKS["xla"]
 def kernel(request):
     """Runs each test with NETWORKS on one encoder kernel."""
     global NETWORKS
-    if request.param == "native" and not native.available():
-        pytest.skip("the native network kernel cannot be built here")
+    if request.param == "native":
+        built_or_skip(native, "the native network kernel")
     NETWORKS = KERNEL_NETWORKS[request.param]
     yield request.param
     NETWORKS = KERNEL_NETWORKS["xla"]
