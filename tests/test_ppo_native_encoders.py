@@ -8,6 +8,7 @@ import platform
 import re
 import subprocess
 import sys
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -212,7 +213,12 @@ def test_kernel_choice(monkeypatch):
     monkeypatch.delenv(nw.KERNEL_ENV, raising=False)
     assert nw.resolve_kernel("auto", widths) == "native"
     assert nw.resolve_kernel("xla", widths) == "xla"
-    assert nw.resolve_kernel("auto", (64, 16, 8, 16)) == "xla"  # widths the kernel does not have
+    nw._WARNED_WIDTHS.discard((64, 16, 8, 16))
+    with pytest.warns(RuntimeWarning, match=r"encoder widths \(64, 16, 8, 16\) differ .* compiled \(32, 16, 8, 16\)"):
+        assert nw.resolve_kernel("auto", (64, 16, 8, 16)) == "xla"  # widths the kernel does not have: loudly
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert nw.resolve_kernel("auto", (64, 16, 8, 16)) == "xla"  # once per widths
     monkeypatch.setenv(nw.KERNEL_ENV, "xla")
     assert nw.resolve_kernel("auto", widths) == "xla"
     assert nw.resolve_kernel("native", widths) == "native"  # an explicit choice beats the variable

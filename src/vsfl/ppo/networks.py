@@ -41,6 +41,7 @@ actor's head, 1 on the critic's head, zero biases.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from collections.abc import Callable, Sequence
 
 import flax.linen as nn
@@ -75,18 +76,36 @@ class UnknownNetworkKernel(UserError, ValueError):
     """A network kernel name that is not one of `KERNELS`, or "native" where it cannot run."""
 
 
+_WARNED_WIDTHS: set[tuple[int, ...]] = set()
+
+
+def _warn_unsupported_widths(widths: tuple[int, ...]) -> None:
+    if widths in _WARNED_WIDTHS or not native.available():
+        return
+    _WARNED_WIDTHS.add(widths)
+    warnings.warn(f"encoder widths {widths} differ from the native network kernel's compiled {native.WIDTHS}: "
+                  "these towers run on the slower XLA encoders (change native.WIDTHS and towers.cc to keep "
+                  "the native kernel)", RuntimeWarning, stacklevel=3)
+
+
 def resolve_kernel(requested: str, widths: tuple[int, int, int, int]) -> str:
     """The kernel ("xla" or "native") that computes encoders of these widths (object_hidden,
     object_embed, action_hidden, action_embed) on the default backend.
 
     "auto" is replaced by `$VSFL_NETWORK_KERNEL` when set, then means "native" on the CPU when the
-    native kernel builds and supports the widths, else "xla". "native" where it cannot run raises
-    UnknownNetworkKernel (or NativeEncoderError when it does not build)."""
+    native kernel builds and supports the widths, else "xla"; on a CPU whose native kernel builds,
+    widths other than the compiled ones fall back with a warning (once per widths), never
+    silently. "native" where it cannot run raises UnknownNetworkKernel (or NativeEncoderError
+    when it does not build)."""
     requested = native_build.requested_kernel(requested, KERNEL_ENV, KERNELS, UnknownNetworkKernel, "network",
                                               "Tower.kernel")
     if requested == "auto":
-        usable = jax.default_backend() == "cpu" and native.supports(widths) and native.available()
-        return "native" if usable else "xla"
+        if jax.default_backend() != "cpu":
+            return "xla"
+        if not native.supports(widths):
+            _warn_unsupported_widths(tuple(widths))
+            return "xla"
+        return "native" if native.available() else "xla"
     if requested == "native":
         if not native.supports(widths):
             raise UnknownNetworkKernel(f"the native network kernel computes encoder widths {native.WIDTHS} only, "
