@@ -188,3 +188,22 @@ def test_presets_keep_method_ratios_and_budgets_round_to_iterations():
         budget_config(config, 0)
     with pytest.raises(UserError, match="unknown preset 'gpu'; known: " + ", ".join(PRESETS)):
         get_preset("gpu")
+
+
+def test_curriculum_options_change_one_field_with_its_type():
+    from vsfl.curriculum.config import PLRConfig, VSFLConfig
+    from vsfl.experiments.presets import with_options
+    from vsfl.experiments.train_run import resolve_spec
+
+    config = with_options(VSFLConfig(), ["alpha=0.1", "update_interval=5"])
+    assert config.alpha == 0.1 and config.update_interval == 5 and config.subsample_size == VSFLConfig().subsample_size
+    assert with_options(PLRConfig(), ["duplicate_check=false"]).duplicate_check is False
+    assert with_options(VSFLConfig(), None) == VSFLConfig()
+    for bad, message in (("alpha", "KEY=VALUE"), ("beta=1", "not a field of VSFLConfig; known: "),
+                         ("update_interval=2.5", "expected a int"), ("alpha=x", "expected a float")):
+        with pytest.raises(UserError, match=message):
+            with_options(VSFLConfig(), [bad])
+    with pytest.raises(UserError, match="buffer_size must be at least 1"):
+        with_options(PLRConfig(), ["buffer_size=0"])
+    spec, _ = resolve_spec("v-sfl", preset="tiny", curriculum=["alpha=0.5"])
+    assert spec.curriculum.alpha == 0.5 and spec.to_json()["curriculum"]["alpha"] == 0.5

@@ -67,6 +67,7 @@ def train(
     lr: Annotated[float | None, typer.Option(help="Adam learning rate, in (0, 1] (default 2.5e-4, see docs/ppo.md).", callback=LR)] = None,
     lanes: Annotated[str | None, typer.Option(help="Seeds on one device: vmap (batched) or map (one after another; "
                                                    "PLR/ACCEL branch for real) [default: vmap].")] = None,
+    curriculum: Annotated[list[str] | None, typer.Option(help="KEY=VALUE: change a field of the method's curriculum config (repeatable), e.g. alpha=0.1 for V-SFL (docs/curricula.md).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
     tensorboard: Annotated[bool, typer.Option("--tensorboard", help="Also write TensorBoard event files to RUN_DIR/tensorboard (extra: tensorboard).")] = False,
     stop_after_chunks: Annotated[int | None, typer.Option(hidden=True, help="Stop after N chunks (split a run).", callback=POSITIVE)] = None,
@@ -92,7 +93,7 @@ def train(
         fresh = train_run.resolve_spec(
             method, preset=preset or "cpu", steps=steps, seeds=1 if seeds is None else seeds, pool=pool, lr=lr,
             eval_every=eval_every, eval_suites=_suites_option(eval_suites), eval_levels=eval_levels,
-            eval_episodes=eval_episodes, lane_mode=lanes or "vmap")
+            eval_episodes=eval_episodes, lane_mode=lanes or "vmap", curriculum=curriculum)
         changed = train_run.differences(out, fresh[0])
         if changed:
             shown = "; ".join(changed[:3]) + ("; ..." if len(changed) > 3 else "")
@@ -127,7 +128,7 @@ def train(
         spec, level_pool = train_run.resolve_spec(
             method, preset=preset or "cpu", steps=steps, seeds=1 if seeds is None else seeds, pool=pool, lr=lr,
             eval_every=eval_every, eval_suites=_suites_option(eval_suites), eval_levels=eval_levels,
-            eval_episodes=eval_episodes, lane_mode=lanes or "vmap")
+            eval_episodes=eval_episodes, lane_mode=lanes or "vmap", curriculum=curriculum)
     config = spec.ppo
     pool_note = "" if level_pool is None else f", pool {spec.pool['path']} ({level_pool.size} levels, hash {spec.pool['hash']})"
     console.print(f"{'resuming' if resume else 'training'} {spec.method} ({spec.preset} preset): "

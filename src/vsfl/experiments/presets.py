@@ -114,6 +114,42 @@ PRESETS: dict[str, Preset] = {
 DEFAULT_PRESET = "cpu"
 
 
+def with_options(config, options: list[str] | None):
+    """`config` (a curriculum config dataclass) with `KEY=VALUE` options applied, each value
+    read as the field's type (int, float, bool, str). Raises `UserError` for a malformed option,
+    an unknown field (naming the known ones) or a value of the wrong type or range."""
+    if not options:
+        return config
+    fields = {f.name: f for f in dataclasses.fields(config)}
+    changes: dict[str, Any] = {}
+    for option in options:
+        key, sep, text = option.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise UserError(f"--curriculum {option!r}: expected KEY=VALUE (e.g. alpha=0.1)")
+        if key not in fields:
+            raise UserError(f"--curriculum {key}: not a field of {type(config).__name__}; known: {', '.join(fields)}")
+        current = getattr(config, key)
+        try:
+            if isinstance(current, bool):
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError(text)
+                value: Any = text.lower() in ("true", "1")
+            elif isinstance(current, int):
+                value = int(text)
+            elif isinstance(current, float):
+                value = float(text)
+            else:
+                value = text
+        except ValueError:
+            raise UserError(f"--curriculum {key}={text}: expected a {type(current).__name__}") from None
+        changes[key] = value
+    try:
+        return dataclasses.replace(config, **changes)
+    except (ValueError, TypeError) as exc:
+        raise UserError(f"--curriculum: {exc}") from None
+
+
 def get_preset(name: str) -> Preset:
     """The preset `name`; a `UserError` naming the known ones otherwise."""
     try:
@@ -131,4 +167,4 @@ def budget_config(config: PPOConfig, steps: int) -> PPOConfig:
     return config.replace(total_timesteps=iterations * config.batch_size)
 
 
-__all__ = ["DEFAULT_PRESET", "PRESETS", "Preset", "budget_config", "get_preset"]
+__all__ = ["DEFAULT_PRESET", "PRESETS", "Preset", "budget_config", "get_preset", "with_options"]

@@ -35,7 +35,7 @@ from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
 from vsfl.experiments import headroom
 from vsfl.experiments.loop import RUN_FILE, Program, check_run_folder
-from vsfl.experiments.presets import budget_config, get_preset
+from vsfl.experiments.presets import budget_config, get_preset, with_options
 from vsfl.experiments.runs import EvalHook, load_spec, start_or_resume
 from vsfl.experiments.testsets import (
     LevelSet,
@@ -81,8 +81,9 @@ def resolve_spec(method: str | None, preset: str = "cpu", steps: int | None = No
                  pool: str | None = None, lr: float | None = None, eval_every: int | None = None,
                  eval_suites: list[str] | None = None, eval_levels: list[str] | None = None,
                  eval_episodes: int | None = None, eval_greedy: bool = False,
-                 lane_mode: str = "vmap") -> tuple[TrainSpec, LevelSet | None]:
-    """A `TrainSpec` from command-line values, and the training pool (V- methods). Raises
+                 lane_mode: str = "vmap", curriculum: list[str] | None = None) -> tuple[TrainSpec, LevelSet | None]:
+    """A `TrainSpec` from command-line values, and the training pool (V- methods); `curriculum`:
+    KEY=VALUE changes to the method's config at the preset (`presets.with_options`). Raises
     `UserError` for an unknown method or preset, a pool given to a non-V method, a missing or
     empty pool, or bad sizes."""
     if method is None:
@@ -110,7 +111,8 @@ def resolve_spec(method: str | None, preset: str = "cpu", steps: int | None = No
     elif pool is not None:
         raise UserError(f"--pool is for the pool methods ({', '.join(POOL_METHODS)}), not {method}")
     spec = TrainSpec(method=method, preset=preset, seeds=list(range(seeds)), ppo=config,
-                     curriculum=chosen.curriculum_config(method), pool=pool_info, eval_suites=eval_suites,
+                     curriculum=with_options(chosen.curriculum_config(method), curriculum), pool=pool_info,
+                     eval_suites=eval_suites,
                      eval_levels=list(eval_levels or []), eval_episodes=episodes, eval_every=every,
                      eval_greedy=eval_greedy, lane_mode=lane_mode)
     return spec, pool_set
