@@ -105,14 +105,51 @@ def max_truncations(params: EnvParams, num_steps: int) -> int:
     return num_steps // params.max_decisions
 
 
+def initial_state(level: LevelArrays) -> EnvState:
+    """The state an episode on `level` starts in (no observation: `reset_to_level` adds it)."""
+    physics = jax_sim.initial_state(level.ball[:2], level.block_exists)
+    zero = jnp.zeros((), jnp.int32)
+    return EnvState(physics=physics, level=level, frame=zero, eliminations=zero, decisions=zero)
+
+
 def reset_to_level(key: jax.Array, level: LevelArrays, params: EnvParams) -> tuple[jnp.ndarray, EnvState]:
     """Start an episode on `level`. The key is unused (the game is deterministic) but kept for
     the gymnax signature."""
     del key, params
-    physics = jax_sim.initial_state(level.ball[:2], level.block_exists)
-    zero = jnp.zeros((), jnp.int32)
-    state = EnvState(physics=physics, level=level, frame=zero, eliminations=zero, decisions=zero)
+    state = initial_state(level)
     return observe(state), state
+
+
+def decide(state: EnvState, action: jnp.ndarray, params: EnvParams):
+    """The state transition of one policy decision, without observation or reward: apply the
+    click of `action`, then run up to `frame_skip * action_repeat` frames, stopping at success
+    or at the time limit. Returns (new state, terminated, truncated, frames_run, eliminated
+    int32 0/1). `step` is this plus the reward and the observation; the random policy of the
+    grounding metric calls it directly (`vsfl.grounding.random_policy`)."""
+    physics_params = params.physics()
+    scene = scene_of(state.level)
+    was_running = ~rules.solved(state.physics.position) & (state.frame < params.max_frames)
+    point = rules.action_points(state.level)[action]
+    removed = rules.clicked_block(state.level, state.physics.block_active, point)
+    removed = jnp.where(was_running, removed, -1)
+    physics = jax_sim.eliminate(state.physics, removed)
+    budget = jnp.where(was_running, jnp.minimum(params.frames_per_decision, params.max_frames - state.frame), 0)
+    physics, frames_run = jax_sim.run_frames(
+        physics, scene, physics_params, params.frames_per_decision, frame_budget=budget, floor_y=C.WORLD_SIZE
+    )
+    frame_count = state.frame + frames_run
+    is_solved = rules.solved(physics.position)
+    terminated = was_running & is_solved
+    truncated = was_running & ~is_solved & (frame_count >= params.max_frames)
+    eliminated = (removed >= 0).astype(jnp.int32)
+    new_state = EnvState(
+        physics=physics,
+        level=state.level,
+        frame=frame_count,
+        eliminations=state.eliminations + eliminated,
+        decisions=state.decisions + was_running.astype(jnp.int32),
+    )
+    return new_state, terminated, truncated, frames_run, eliminated
 
 
 def step(
@@ -127,40 +164,17 @@ def step(
     gives reward 0.
     """
     del key
-    physics_params = params.physics()
-    scene = scene_of(state.level)
-    was_running = ~rules.solved(state.physics.position) & (state.frame < params.max_frames)
-    point = rules.action_points(state.level)[action]
-    removed = rules.clicked_block(state.level, state.physics.block_active, point)
-    removed = jnp.where(was_running, removed, -1)
-    physics = jax_sim.eliminate(state.physics, removed)
-
-    budget = jnp.where(was_running, jnp.minimum(params.frames_per_decision, params.max_frames - state.frame), 0)
-    physics, frames_run = jax_sim.run_frames(
-        physics, scene, physics_params, params.frames_per_decision, frame_budget=budget, floor_y=C.WORLD_SIZE
-    )
-    frame_count = state.frame + frames_run
-    is_solved = rules.solved(physics.position)
-    terminated = was_running & is_solved
-    truncated = was_running & ~is_solved & (frame_count >= params.max_frames)
+    new_state, terminated, truncated, frames_run, eliminated = decide(state, action, params)
     env_steps = -(-frames_run // params.frame_skip)  # env steps started
-    eliminated = (removed >= 0).astype(jnp.int32)
     raw_reward = (
         C.STEP_PENALTY_PER_SECOND * (params.frame_skip / params.fps) * env_steps
         + C.ELIMINATION_REWARD * eliminated
         + C.SUCCESS_REWARD * terminated
     )
     reward = (raw_reward * params.reward_scale).astype(jnp.float32)
-    new_state = EnvState(
-        physics=physics,
-        level=state.level,
-        frame=frame_count,
-        eliminations=state.eliminations + eliminated,
-        decisions=state.decisions + was_running.astype(jnp.int32),
-    )
     info = {
-        "solved": is_solved,
-        "time_s": frame_count.astype(jnp.float32) / params.fps,
+        "solved": rules.solved(new_state.physics.position),
+        "time_s": new_state.frame.astype(jnp.float32) / params.fps,
         "eliminations": eliminated,
     }
     return observe(new_state), new_state, reward, terminated, truncated, info

@@ -35,10 +35,8 @@ from flax import struct
 
 from vsfl import constants as C
 from vsfl.game import env as E
-from vsfl.game import rules
 from vsfl.game.level_arrays import LevelArrays
 from vsfl.grounding import early_stop
-from vsfl.physics import jax_sim
 
 PENDING, SOLVED, FALLING_OUT, TIME_LIMIT, SETTLED, COASTING, FALLING_LATE = range(7)
 OUTCOMES = {
@@ -145,38 +143,13 @@ class PlayResult:
 # ------------------------------------------------------------------------------------ one lane
 def _reset(level: LevelArrays) -> E.EnvState:
     """`vsfl.game.env.reset_to_level`'s state, without the observation."""
-    zero = jnp.zeros((), jnp.int32)
-    physics = jax_sim.initial_state(level.ball[:2], level.block_exists)
-    return E.EnvState(physics=physics, level=level, frame=zero, eliminations=zero, decisions=zero)
+    return E.initial_state(level)
 
 
 def _decide(state: E.EnvState, action: jnp.ndarray, params: E.EnvParams):
-    """(state, terminated, truncated) of `vsfl.game.env.step` for one decision, without the
-    observation and reward that the random policy does not use."""
-    was_running = ~rules.solved(state.physics.position) & (state.frame < params.max_frames)
-    point = rules.action_points(state.level)[action]
-    removed = rules.clicked_block(state.level, state.physics.block_active, point)
-    removed = jnp.where(was_running, removed, -1)
-    physics = jax_sim.eliminate(state.physics, removed)
-    budget = jnp.where(was_running, jnp.minimum(params.frames_per_decision, params.max_frames - state.frame), 0)
-    physics, frames_run = jax_sim.run_frames(
-        physics,
-        E.scene_of(state.level),
-        params.physics(),
-        params.frames_per_decision,
-        frame_budget=budget,
-        floor_y=C.WORLD_SIZE,
-    )
-    frame = state.frame + frames_run
-    is_solved = rules.solved(physics.position)
-    terminated = was_running & is_solved
-    truncated = was_running & ~is_solved & (frame >= params.max_frames)
-    new_state = state.replace(
-        physics=physics,
-        frame=frame,
-        eliminations=state.eliminations + (removed >= 0).astype(jnp.int32),
-        decisions=state.decisions + was_running.astype(jnp.int32),
-    )
+    """(state, terminated, truncated) of `vsfl.game.env.step` for one decision (`E.decide`: the
+    observation and reward, which the random policy does not use, are not computed)."""
+    new_state, terminated, truncated, _, _ = E.decide(state, action, params)
     return new_state, terminated, truncated
 
 
