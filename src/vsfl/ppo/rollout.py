@@ -7,8 +7,12 @@ The auto-reset is done here (with the env's `step` and `reset_to_level`) rather 
 `auto_reset_step`, because a truncated step must keep its final observation's value for the
 bootstrap (`gae.py`).
 
-The env is any object with the functions of `vsfl.game.env` (`reset_to_level`, `step`); the
-default is that module. Two optional declarations of an env make a recorded play cheaper (that
+The env is any object with the functions of `vsfl.game.env`: `reset_to_level(key, level,
+params) -> (obs, state)` and `step(key, state, action, params) -> (obs, state, reward,
+terminated, truncated, info with "solved")`, observations of `vsfl.constants.OBSERVATION_SIZE`
+floats and `NUM_ACTIONS` discrete actions (the sizes the networks are built for); the default
+is that module. PPO never reads a level's fields: a batch of levels is any pytree with a
+leading env axis (`batch_size`). Two optional declarations of an env make a recorded play cheaper (that
 module makes both):
 
 - `RESET_IGNORES_KEY = True`: a reset depends on the level alone; without a level source the
@@ -33,6 +37,12 @@ from vsfl.ppo.networks import Networks
 
 LevelSource = Callable[[jax.Array], Any]
 """A jittable `key -> LevelArrays` (one level)."""
+
+
+def batch_size(levels) -> int:
+    """The number of levels in a batch: the leading axis of its leaves (PPO never reads a
+    level's fields; a level is whatever pytree the env's `reset_to_level` takes)."""
+    return jax.tree.leaves(levels)[0].shape[0]
 
 
 def default_env():
@@ -105,7 +115,7 @@ def make_play(env_params, networks: Networks, num_steps: int, *, record: bool = 
     batched_reset = jax.vmap(env.reset_to_level, in_axes=(0, 0, None))
 
     def play(params, key, levels, resample: LevelSource | None = None):
-        num_envs = levels.ball.shape[0]
+        num_envs = batch_size(levels)
         reset_key, key = jax.random.split(key)
         obs, state = batched_reset(jax.random.split(reset_key, num_envs), levels, env_params)
         zeros = jnp.zeros((num_envs,), jnp.float32)
