@@ -118,6 +118,12 @@ def _learn_template(out: Path, preset: str, steps: int, solvable: bool, quiet: b
             "random_policy": random, "plot": str(curve)}
 
 
+LONGER_RUNS = ("On this 2-core CPU, DR's zero-shot success on fresh DR levels first left the random policy's "
+               "by 10 points at about 1.5 M steps per seed (5 M-step comparison, benchmarks/RESULTS.md).")
+"""What the longer cpu-preset runs showed, for the demo's closing sentence (a pointer to the
+measured figures, which are in RESULTS.md)."""
+
+
 def verdict(template: dict | None, summary: dict[str, float | None], headroom: dict[str, dict | None],
             steps: int) -> str:
     """One plain sentence on what the demo's budget showed, and the paper-scale command."""
@@ -152,7 +158,7 @@ def verdict(template: dict | None, summary: dict[str, float | None], headroom: d
             clause += ", too close to the random line for this budget to compare curricula"
         parts.append(clause)
     sentence = "; ".join(parts) if parts else "nothing was trained"
-    return f"{sentence[0].upper()}{sentence[1:]}. The paper-scale experiment: {PAPER_COMMAND}"
+    return f"{sentence[0].upper()}{sentence[1:]}. {LONGER_RUNS} The paper-scale experiment: {PAPER_COMMAND}"
 
 
 def demo(
