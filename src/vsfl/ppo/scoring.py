@@ -21,7 +21,8 @@ from vsfl.curriculum.types import LevelScores
 from vsfl.ppo.config import PPOConfig
 from vsfl.ppo.gae import gae
 from vsfl.ppo.networks import Networks
-from vsfl.ppo.rollout import Trajectory, batch_size, make_play
+from vsfl.ppo.rollout import Trajectory, make_play
+from vsfl.ppo.rollout import batch_size as level_count
 from vsfl.ppo.runner import Runner
 from vsfl.ppo.update import UPDATE_METRIC_KEYS, Batch, make_update
 
@@ -123,9 +124,9 @@ def make_rollout_and_score(config: PPOConfig, env_params, networks: Networks, en
         scores = level_scores(traj, advantages, mc_advantages + traj.values, first_episode_only=resample is not None)
         steps = traj.rewards.size
         if train:
-            if batch_size(levels) != config.num_envs:
+            if level_count(levels) != config.num_envs:
                 raise ValueError(f"a training rollout needs num_envs = {config.num_envs} levels, "
-                                 f"got {batch_size(levels)}")
+                                 f"got {level_count(levels)}")
             flat = lambda x: x.reshape((steps,) + x.shape[2:])
             batch = Batch(obs=flat(traj.obs), actions=flat(traj.actions), log_probs=flat(traj.log_probs),
                           advantages=flat(advantages), returns=flat(returns), values=flat(traj.values))
@@ -145,7 +146,7 @@ def make_rollout_and_score(config: PPOConfig, env_params, networks: Networks, en
 def _chunked(levels, chunk: int):
     """Pad a LevelArrays batch [N] (with copies of its first level) to a multiple of `chunk` and
     reshape it to [N / chunk, chunk]."""
-    n = batch_size(levels)
+    n = level_count(levels)
     num_chunks = -(-n // chunk)
     pad = num_chunks * chunk - n
 
@@ -166,7 +167,7 @@ def make_estimate_success(config: PPOConfig, env_params, networks: Networks, env
     play = make_play(env_params, networks, config.success_num_steps, record=False, env=env)
 
     def estimate_success(runner: Runner, key: jax.Array, levels):
-        n = batch_size(levels)
+        n = level_count(levels)
         chunks, num_chunks = _chunked(levels, min(config.success_batch_size, n))
 
         def one_chunk(args):
@@ -192,7 +193,7 @@ def make_evaluate(env_params, networks: Networks, *, greedy: bool = False, batch
     play = make_play(env_params, networks, env_params.max_decisions, record=False, greedy=greedy, env=env)
 
     def evaluate(params, key, levels, num_episodes: int):
-        n = batch_size(levels)
+        n = level_count(levels)
         tiled = jax.tree.map(lambda x: jnp.repeat(x, num_episodes, axis=0), levels)
         chunks, num_chunks = _chunked(tiled, min(batch_size, n * num_episodes))
 
