@@ -102,7 +102,7 @@ def write_cvar(out_dir: str | Path, result: dict) -> list[Path]:
     alphas = result["alphas"]
     fig, ax = plt.subplots(figsize=(5.2, 3.6))
     curves = np.array([[lane["cvar"][str(a)] for a in alphas] for lane in result["lanes"]])
-    for lane, curve in zip(result["lanes"], curves):
+    for curve in curves:
         ax.plot(alphas, curve, color="tab:blue", alpha=0.35, lw=1, label=None)
     ax.plot(alphas, curves.mean(axis=0), color="tab:blue", lw=2, marker="o", label=f"policy (mean of {len(curves)})")
     ax.plot(alphas, [result["random_policy"]["cvar"][str(a)] for a in alphas], color="gray", ls="--", marker="o",
