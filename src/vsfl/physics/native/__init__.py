@@ -4,8 +4,8 @@
 
 - "xla": the pure-JAX kernel (any backend; the reference the native kernel is tested against);
 - "native": an XLA FFI custom call for the CPU, C++ with GCC vector extensions, that runs each
-  group of scenes (four SIMD vectors, whose solver dependency chains overlap: 64 scenes with
-  AVX-512) through all its frames with its state in L1, and finishes balls at rest in closed
+  group of scenes (four SIMD vectors, whose solver dependency chains overlap: 32 scenes with
+  AVX2; x86-64 builds leave AVX-512 out, see COMPILE_FLAGS) through all its frames with its state in L1, and finishes balls at rest in closed
   form (same bits). It is several times faster than the XLA kernel on the CPU (figures:
   benchmarks/RESULTS.md, `vsfl bench sim`).
 
@@ -23,6 +23,7 @@ compiler, `available()` is False, a one-line warning says why, and the XLA kerne
 from __future__ import annotations
 
 import functools
+import platform
 from pathlib import Path
 
 import jax
@@ -39,6 +40,14 @@ COMPILE_FLAGS = (
     "-O3", "-march=native", "-std=c++17", "-shared", "-fPIC",
     # IEEE float32 as XLA computes it: no FMA contraction, no reassociation.
     "-ffp-contract=off", "-fno-math-errno",
+) + (
+    # The kernel's AVX-512 code path (16-float vectors, gathers and masked scatters) gave wrong
+    # trajectories on an AMD Zen 4 VM (2026-12-21): an untrained policy solved 30.9% of the
+    # dr-fresh suite against 41.2% with the XLA kernel and with this kernel built for AVX2, and
+    # tests/test_cli_checkpoints.py and the headroom tests failed. Until that path is found and
+    # fixed, x86-64 builds leave AVX-512 out and run the 8-float AVX2 path (on an AVX2 CPU this
+    # flag changes nothing).
+    ("-mno-avx512f",) if platform.machine() in ("x86_64", "AMD64") else ()
 )
 BALL_FIELDS = 9
 PARAM_FIELDS = 9
