@@ -19,8 +19,10 @@ from tests.native_required import skip_unless_built
 from vsfl import native_build
 from vsfl.constants import MAX_OBJECTS, OBJECT_FEATURES, OBSERVATION_SIZE
 from vsfl.ppo import native
+from vsfl.ppo import network_kernel as nk
 from vsfl.ppo import networks as nw
 from vsfl.ppo.config import PPOConfig
+from vsfl.ppo.reference_network import split_observation
 
 pytestmark = skip_unless_built(native, "the native network kernel")
 
@@ -46,12 +48,12 @@ def random_observations(count: int, seed: int, absent: float = 0.4) -> jnp.ndarr
 
 
 def xla_features(weights, obs, relu=False):
-    """The reference: the XLA encoders of networks.py, in the single-product form."""
+    """The reference: the XLA kernel's encoders, in the single-product form."""
     act = jax.nn.relu if relu else jnp.tanh
-    objects, actions = nw.split_observation(obs)
-    object_encoder = nw._Encoder(act, nw._affine(weights[0], weights[1]), nw._affine(weights[2], weights[3]))
-    action_encoder = nw._Encoder(act, nw._affine(weights[4], weights[5]), nw._affine(weights[6], weights[7]))
-    pooled_sum, pooled_max, a = nw._encode_at_once(object_encoder, action_encoder, objects, actions)
+    objects, actions = split_observation(obs)
+    object_encoder = nk._Encoder(act, nk._affine(weights[0], weights[1]), nk._affine(weights[2], weights[3]))
+    action_encoder = nk._Encoder(act, nk._affine(weights[4], weights[5]), nk._affine(weights[6], weights[7]))
+    pooled_sum, pooled_max, a = nk._encode_at_once(object_encoder, action_encoder, objects, actions)
     return jnp.concatenate([pooled_sum, pooled_max, a], axis=-1)
 
 
@@ -197,8 +199,7 @@ def test_gradients_are_deterministic():
 @pytest.mark.slow
 def test_towers_on_both_kernels_agree_in_value_and_gradient():
     config = PPOConfig()
-    base = nw.make_networks(config)
-    towers = {k: dataclasses.replace(base.actor, kernel=k) for k in ("xla", "native")}
+    towers = {k: nw.make_networks(config, kernel=k).actor for k in ("xla", "native")}
     params = towers["xla"].init(jax.random.PRNGKey(0), jnp.zeros((1, OBSERVATION_SIZE)))
     obs = random_observations(2000, 19)  # >= ROW_BY_ROW_MIN_SAMPLES: the XLA row-by-row form
     outs = {k: t.apply(params, obs) for k, t in towers.items()}
@@ -209,24 +210,84 @@ def test_towers_on_both_kernels_agree_in_value_and_gradient():
 
 
 def test_kernel_choice(monkeypatch):
-    widths = native.WIDTHS
-    monkeypatch.delenv(nw.KERNEL_ENV, raising=False)
-    assert nw.resolve_kernel("auto", widths) == "native"
-    assert nw.resolve_kernel("xla", widths) == "xla"
-    nw._WARNED_WIDTHS.discard((64, 16, 8, 16))
+    wide = PPOConfig(object_hidden=64)
+    monkeypatch.delenv(nk.KERNEL_ENV, raising=False)
+    assert nk.choose_kernel("auto", PPOConfig()).name == "native"
+    assert nk.choose_kernel("xla", PPOConfig()) is nk.XLA
+    nk._WARNED.discard(("widths", (64, 16, 8, 16)))
     with pytest.warns(RuntimeWarning, match=r"encoder widths \(64, 16, 8, 16\) differ .* compiled \(32, 16, 8, 16\)"):
-        assert nw.resolve_kernel("auto", (64, 16, 8, 16)) == "xla"  # widths the kernel does not have: loudly
+        assert nk.choose_kernel("auto", wide) is nk.XLA  # widths the kernel does not have: loudly
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        assert nw.resolve_kernel("auto", (64, 16, 8, 16)) == "xla"  # once per widths
-    monkeypatch.setenv(nw.KERNEL_ENV, "xla")
-    assert nw.resolve_kernel("auto", widths) == "xla"
-    assert nw.resolve_kernel("native", widths) == "native"  # an explicit choice beats the variable
-    monkeypatch.setenv(nw.KERNEL_ENV, "fast")
-    with pytest.raises(nw.UnknownNetworkKernel, match="unknown network kernel 'fast'.*auto, xla, native"):
-        nw.resolve_kernel("auto", widths)
-    with pytest.raises(nw.UnknownNetworkKernel, match=r"widths \(32, 16, 8, 16\) only"):
-        nw.resolve_kernel("native", (64, 16, 8, 16))
+        assert nk.choose_kernel("auto", wide) is nk.XLA  # once per widths
+    monkeypatch.setenv(nk.KERNEL_ENV, "xla")
+    assert nk.choose_kernel("auto", PPOConfig()) is nk.XLA
+    assert nk.choose_kernel("native", PPOConfig()).name == "native"  # an explicit choice beats the variable
+    monkeypatch.setenv(nk.KERNEL_ENV, "fast")
+    with pytest.raises(nk.UnknownNetworkKernel, match="unknown network kernel 'fast'.*auto, xla, native"):
+        nk.choose_kernel("auto", PPOConfig())
+    with pytest.raises(nk.UnknownNetworkKernel, match=r"widths \(32, 16, 8, 16\) only, not \(64, 16, 8, 16\)"):
+        nw.make_networks(wide, kernel="native")
+    kernel = nk.choose_kernel("native", PPOConfig())
+    assert nk.choose_kernel(kernel, wide) is kernel  # a kernel object is taken as it is
+
+
+def test_the_kernel_is_chosen_once_when_the_networks_are_made(monkeypatch):
+    """The environment variable is read by make_networks, never while tracing: networks made
+    before it changes keep their kernel (and trace without reading it)."""
+    monkeypatch.setenv(nk.KERNEL_ENV, "xla")
+    on_xla = nw.make_networks(PPOConfig())
+    monkeypatch.delenv(nk.KERNEL_ENV)
+    on_native = nw.make_networks(PPOConfig())
+    assert on_xla.kernel is nk.XLA and on_xla.actor.kernel is on_xla.critic.kernel
+    assert on_native.kernel == nk.NativeKernel((nk.TANH_DENSE_BWD, nk.TANH_DENSE_BWD), whole_tower=True)
+    monkeypatch.setenv(nk.KERNEL_ENV, "bogus")  # would raise if it were read now
+    params = on_xla.init(jax.random.PRNGKey(0))
+    obs = random_observations(8, 45)
+    hlo = {name: jax.jit(n.logits).lower(params, obs).as_text() for name, n in (("xla", on_xla), ("native", on_native))}
+    assert "vsfl_encode" not in hlo["xla"] and "vsfl_encode" in hlo["native"]
+    assert "vsfl_tower_forward" in jax.jit(on_native.inference_logits).lower(params, obs).as_text()
+
+
+def test_a_native_plan_names_what_it_leaves_to_xla():
+    """MLP widths that are not multiples of 16 run on XLA: said in a warning when the kernel is
+    chosen (once per MLP), never silently."""
+    config = PPOConfig(mlp_hidden=(100, 64))
+    nk._WARNED.discard(("plan", (100, 64), "tanh"))
+    with pytest.warns(RuntimeWarning, match=r"runs MLP layer 0, the acting forward of MLP \(100, 64\) on XLA"):
+        networks = nw.make_networks(config, kernel="native")
+    assert networks.kernel == nk.NativeKernel((nk.XLA_LAYER, nk.DENSE_GRADS), whole_tower=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert nw.make_networks(config).kernel == networks.kernel
+        assert nw.make_networks(PPOConfig(activation="relu")).kernel == nk.NativeKernel(
+            (nk.DENSE_GRADS, nk.DENSE_GRADS), whole_tower=True)
+    params = networks.init(jax.random.PRNGKey(1))
+    obs = random_observations(50, 46)
+    reference = nw.make_networks(config, kernel="xla")
+    np.testing.assert_allclose(networks.logits(params, obs), reference.logits(params, obs), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(networks.inference_value(params, obs), reference.value(params, obs), rtol=0, atol=1e-5)
+
+
+def test_native_encoders_refuse_other_widths():
+    weights = list(random_weights(47))
+    weights[0] = jnp.zeros((9, 64))
+    with pytest.raises(ValueError, match=r"compiled widths \(32, 16, 8, 16\)"):
+        native.encode(tuple(weights), random_observations(4, 48))
+
+
+def test_a_library_compiled_for_other_widths_is_refused(monkeypatch):
+    """The library reports the shape it was compiled for; loading one that is not
+    `native.COMPILED_SHAPE` (encoders.h changed without native.WIDTHS) is a NativeEncoderError."""
+    library = __import__("ctypes").cdll.LoadLibrary(str(native.build()))
+    assert native._compiled_shape_problem(library) is None
+    monkeypatch.setattr(native, "COMPILED_SHAPE", (12, 9, 7, 64, 16, 8, 16))
+    fresh = native_build.NativeLibrary(native.SOURCES, native.COMPILE_FLAGS, {}, native.NativeEncoderError,
+                                       "the native CPU network kernel", "using the XLA encoders", name="towers",
+                                       check=native._compiled_shape_problem)
+    with pytest.raises(native.NativeEncoderError, match=r"compiled for .* \(12, 9, 7, 32, 16, 8, 16\), but "
+                                                        r"vsfl.ppo.native expects \(12, 9, 7, 64, 16, 8, 16\)"):
+        fresh.require()
 
 
 def test_a_missing_compiler_is_a_clear_error(monkeypatch, tmp_path):
@@ -251,7 +312,7 @@ TILE_TESTS = ("features_match or weight_gradients_match or tower_forward_matches
 ])
 @pytest.mark.slow
 def test_builds_for_every_vector_width_compute_the_same_functions(march, instruction_set, needs, tmp_path):
-    """The register tiles take their shapes from the target's registers (towers.cc): the kernel
+    """The register tiles take their shapes from the target's registers (simd.h): the kernel
     built for SSE2, AVX2 and AVX-512 (where this CPU runs it) passes the XLA comparisons, and
     reports the instruction set it was built for."""
     if not needs <= native_build.cpu_flags():
@@ -277,7 +338,7 @@ def test_a_bad_target_cpu_is_a_clear_error(monkeypatch):
 # --- The whole-tower forward (inference) -------------------------------------------------------
 
 def tower_parameters(outputs: int, seed: int, activation: str = "tanh"):
-    tower = dataclasses.replace(nw.make_networks(PPOConfig(activation=activation)).actor, outputs=outputs, kernel="xla")
+    tower = dataclasses.replace(nw.make_networks(PPOConfig(activation=activation), kernel="xla").actor, outputs=outputs)
     return tower, tower.init(jax.random.PRNGKey(seed), jnp.zeros((1, OBSERVATION_SIZE)))["params"]
 
 
@@ -287,7 +348,7 @@ def test_tower_forward_matches_the_flax_tower(outputs, activation):
     # Larger weights than at initialisation, so that every layer matters to the outputs.
     params = jax.tree.map(lambda p: p * 3.0, params)
     obs = random_observations(77, 21)  # a partial tile and a partial chunk
-    encoder = tuple(params[layer][name] for layer in nw.ENCODER_LAYERS for name in ("kernel", "bias"))
+    encoder = tuple(params[layer][name] for layer in nk.ENCODER_LAYERS for name in ("kernel", "bias"))
     mlp = tuple(params[layer][name] for layer in ("mlp_0", "mlp_1", "head") for name in ("kernel", "bias"))
     outs = native.tower_forward(encoder, mlp, obs, relu=activation == "relu")
     expected = tower.apply({"params": params}, obs)
@@ -323,7 +384,7 @@ def _python(code: str, **env):
 @pytest.mark.slow
 def test_without_a_compiler_the_networks_fall_back_to_xla_with_one_warning(tmp_path):
     code = ("import jax.numpy as jnp; from vsfl.ppo.config import PPOConfig; from vsfl.ppo import networks; "
-            "n = networks.make_networks(PPOConfig()); print(networks.resolve_kernel('auto', (32, 16, 8, 16))); "
+            "n = networks.make_networks(PPOConfig()); print(n.kernel.name); "
             "import jax; p = n.init(jax.random.PRNGKey(0)); print(n.logits(p, jnp.ones((2, 122))).shape)")
     out = _python(code, CXX=str(tmp_path / "no-cxx"), VSFL_CACHE_DIR=str(tmp_path / "cache"))
     assert out.returncode == 0, out.stderr
@@ -413,7 +474,7 @@ def test_hidden_affine_has_the_gradients_of_a_dense_layer():
 
     plain = lambda x, k, b: jnp.dot(x, k) + b
     want = jax.vmap(jax.value_and_grad(lambda *a: loss(plain, *a), argnums=(0, 1, 2)))(x, kernel, bias)
-    got = jax.vmap(jax.value_and_grad(lambda *a: loss(nw.hidden_affine, *a), argnums=(0, 1, 2)))(x, kernel, bias)
+    got = jax.vmap(jax.value_and_grad(lambda *a: loss(nk.hidden_affine, *a), argnums=(0, 1, 2)))(x, kernel, bias)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-3)
 
@@ -421,9 +482,8 @@ def test_hidden_affine_has_the_gradients_of_a_dense_layer():
 def test_native_towers_initialise_the_same_parameters_as_xla_towers():
     """The MLP layers of a native tower (parameters without flax's Dense) keep Dense's names,
     shapes, initialisers and keys."""
-    base = nw.make_networks(PPOConfig()).critic
     dummy = jnp.zeros((1, OBSERVATION_SIZE))
-    trees = [dataclasses.replace(base, kernel=k).init(jax.random.PRNGKey(4), dummy) for k in ("xla", "native")]
+    trees = [nw.make_networks(PPOConfig(), kernel=k).critic.init(jax.random.PRNGKey(4), dummy) for k in ("xla", "native")]
     assert jax.tree.structure(trees[0]) == jax.tree.structure(trees[1])
     for a, b in zip(jax.tree.leaves(trees[0]), jax.tree.leaves(trees[1]), strict=True):
         np.testing.assert_array_equal(a, b)
@@ -441,7 +501,7 @@ def test_tanh_affine_has_the_gradients_of_tanh_after_a_dense_layer(samples, fan_
     bias = jnp.asarray(rng.normal(size=(fan_out,)).astype(np.float32) * 0.1)
     weights = jnp.asarray(rng.normal(size=(samples, fan_out)).astype(np.float32))
     plain = jax.jit(jax.value_and_grad(lambda *a: jnp.sum(jnp.tanh(a[0] @ a[1] + a[2]) * weights), argnums=(0, 1, 2)))
-    fused = jax.jit(jax.value_and_grad(lambda *a: jnp.sum(nw.tanh_affine(*a) * weights), argnums=(0, 1, 2)))
+    fused = jax.jit(jax.value_and_grad(lambda *a: jnp.sum(nk.tanh_affine(*a) * weights), argnums=(0, 1, 2)))
     for got, want in zip(jax.tree.leaves(fused(x, kernel, bias)), jax.tree.leaves(plain(x, kernel, bias)), strict=True):
         assert float(jnp.max(jnp.abs(got - want))) <= 1e-5 * float(jnp.max(jnp.abs(want))) + 1e-6
 

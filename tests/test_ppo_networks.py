@@ -1,8 +1,6 @@
 """The Appendix C networks: object order does not matter, action order does, no shared params.
 Every test runs on both encoder kernels (xla, and native where it builds)."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -12,25 +10,22 @@ from tests.native_required import built_or_skip
 from vsfl.constants import MAX_OBJECTS, NUM_ACTIONS, OBJECT_FEATURES, OBSERVATION_SIZE
 from vsfl.ppo import native
 from vsfl.ppo.config import PPOConfig
-from vsfl.ppo.networks import OBJECT_PART, Networks, make_networks
+from vsfl.ppo.networks import make_networks
 
-DEFAULT = make_networks(PPOConfig())
-PARAMS = DEFAULT.init(jax.random.PRNGKey(0))
-KERNEL_NETWORKS = {kernel: Networks(dataclasses.replace(DEFAULT.actor, kernel=kernel),
-                                    dataclasses.replace(DEFAULT.critic, kernel=kernel))
-                   for kernel in ("xla", "native")}
-NETWORKS = KERNEL_NETWORKS["xla"]
+OBJECT_PART = MAX_OBJECTS * OBJECT_FEATURES
+PARAMS = make_networks(PPOConfig(), kernel="xla").init(jax.random.PRNGKey(0))
+NETWORKS = None
 
 
 @pytest.fixture(params=["xla", "native"], autouse=True)
 def kernel(request):
-    """Runs each test with NETWORKS on one encoder kernel."""
+    """Runs each test with NETWORKS on one kernel."""
     global NETWORKS
     if request.param == "native":
         built_or_skip(native, "the native network kernel")
-    NETWORKS = KERNEL_NETWORKS[request.param]
+    NETWORKS = make_networks(PPOConfig(), kernel=request.param)
     yield request.param
-    NETWORKS = KERNEL_NETWORKS["xla"]
+    NETWORKS = None
 
 
 def observation(num_objects: int, seed: int) -> np.ndarray:
@@ -108,7 +103,7 @@ def test_actor_and_critic_share_no_parameters():
 def test_row_by_row_and_single_product_forms_agree():
     """Batches at or above ROW_BY_ROW_MIN_SAMPLES take the row-by-row path; the same samples
     padded below it take the single-product path. Both must give the same outputs and gradients."""
-    from vsfl.ppo.networks import ROW_BY_ROW_MIN_SAMPLES
+    from vsfl.ppo.network_kernel import ROW_BY_ROW_MIN_SAMPLES
 
     big = np.stack([observation(1 + i % MAX_OBJECTS, i) for i in range(ROW_BY_ROW_MIN_SAMPLES)])
     big[3, :OBJECT_PART] = 0.0  # an empty scene pools to zeros on both paths
@@ -149,29 +144,3 @@ def test_narrow_affine_has_the_gradients_of_a_dense_layer(outputs_):
     got = jax.vmap(jax.value_and_grad(lambda *a: loss(narrow_affine, *a), argnums=(0, 1, 2)))(x, kernel, bias)
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
-
-
-def test_head_parameters_are_those_of_flax_dense():
-    """The head keeps flax Dense's name, shapes, initialiser and key: a Dense built the same way
-    inside the tower's scope initialises to the same bits."""
-    import flax.linen as nn
-
-    from vsfl.ppo.networks import _dense
-
-    class DenseHeadTower(nn.Module):
-        @nn.compact
-        def __call__(self, x):
-            return _dense(NUM_ACTIONS, 0.01, "head")(x)
-
-    x = jnp.zeros((1, 256), jnp.float32)
-    dense = DenseHeadTower().init(jax.random.PRNGKey(0), x)["params"]["head"]
-    from vsfl.ppo.networks import _DenseParameters
-
-    class OursHeadTower(nn.Module):
-        @nn.compact
-        def __call__(self, x):
-            return _DenseParameters(256, NUM_ACTIONS, 0.01, name="head")()
-
-    ours = OursHeadTower().init(jax.random.PRNGKey(0), x)["params"]["head"]
-    for name in ("kernel", "bias"):
-        np.testing.assert_array_equal(np.asarray(dense[name]), np.asarray(ours[name]))

@@ -86,3 +86,28 @@ def test_the_shuffle_hash_is_a_bijection():
     x = jnp.asarray(np.random.default_rng(5).integers(0, 2**32, 100_000, dtype=np.uint64).astype(np.uint32))
     np.testing.assert_array_equal(_unfmix32(_fmix32(x)), x)
     np.testing.assert_array_equal(_fmix32(_unfmix32(x)), x)
+
+
+def test_the_update_orders_minibatches_by_the_permutation_it_was_made_with():
+    """The permutation is chosen once, by make_update: the default is shuffled_indices (the same
+    bits as naming it); another permutation gives another update, and it is what is called."""
+    from vsfl.ppo.update import shuffled_indices
+
+    config = BASE.replace(target_kl=None, learning_rate=1e-3, update_epochs=2)
+    networks = make_networks(config, kernel="xla")
+    runner = init_runner(config, networks, jax.random.PRNGKey(0))
+    calls = []
+
+    def reversed_order(key, n):
+        calls.append(n)
+        return jnp.arange(n - 1, -1, -1, dtype=jnp.int32)
+
+    def params_after(*permutation):
+        update = jax.jit(make_update(config, networks, *permutation))
+        return jax.tree.leaves(update(runner, jax.random.PRNGKey(1), batch())[0].params)
+
+    default, named, other = params_after(), params_after(shuffled_indices), params_after(reversed_order)
+    assert calls == [128]  # traced once, inside the epoch scan, on the whole batch
+    for a, b in zip(default, named, strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert any(not np.array_equal(a, b) for a, b in zip(default, other, strict=True))

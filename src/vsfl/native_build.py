@@ -1,9 +1,11 @@
 """Building and loading vsfl's native CPU kernels (XLA FFI custom calls written in C++).
 
-A kernel is one C++ source file shipped in the package. It is compiled on first use with the
-system C++ compiler (`$CXX`, else the first of c++, g++, clang++ on the PATH) against jaxlib's
-FFI headers, and the shared library is cached under `$VSFL_CACHE_DIR/kernels` (default
-`~/.cache/vsfl/kernels`). The cache key is the source, the jax version, the compile flags and the
+A kernel is one or more C++ source files shipped in the package, with the headers next to them.
+It is compiled on first use with the system C++ compiler (`$CXX`, else the first of c++, g++,
+clang++ on the PATH) against jaxlib's FFI headers (several sources each to an object file, in
+parallel, then linked into one library), and the shared library is cached under
+`$VSFL_CACHE_DIR/kernels` (default `~/.cache/vsfl/kernels`). The cache key covers every source
+and every header (`*.h`) in the sources' folders, the jax version, the compile flags and the
 CPU's instruction set (the flags include -march=native, or the -march named by
 $VSFL_NATIVE_MARCH); the library is written to a temporary file and renamed, so concurrent
 processes can build the same kernel at once.
@@ -22,7 +24,8 @@ import shutil
 import subprocess
 import tempfile
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -100,26 +103,75 @@ def target_flags(flags: Sequence[str], error: type[NativeBuildError] = NativeBui
     return tuple(f"-march={march}" if flag == "-march=native" else flag for flag in flags)
 
 
-def library_path(source: Path, flags: Sequence[str]) -> Path:
-    """The cached library of `source` built with `flags` (after `target_flags`) on this machine
-    and jax version."""
+Sources = Path | Sequence[Path]
+"""A kernel's C++ sources: one file, or several compiled together into one library."""
+
+
+def _sources(sources: Sources) -> tuple[Path, ...]:
+    return (sources,) if isinstance(sources, Path) else tuple(sources)
+
+
+def kernel_files(sources: Sources) -> tuple[Path, ...]:
+    """Every file a kernel's library is built from: its sources, then the headers (`*.h`) in their
+    folders, which the sources include."""
+    sources = _sources(sources)
+    folders = sorted({source.parent for source in sources})
+    return sources + tuple(header for folder in folders for header in sorted(folder.glob("*.h")))
+
+
+def library_path(sources: Sources, flags: Sequence[str], name: str | None = None) -> Path:
+    """The cached library of `sources` (and their headers) built with `flags` (after
+    `target_flags`) on this machine and jax version; `name` (default: the first source's stem)
+    begins its file name."""
     flags = target_flags(flags)
     key = hashlib.sha256()
-    key.update(source.read_bytes())
+    for path in kernel_files(sources):
+        key.update(f"{path.name}\0{path.stat().st_size}\0".encode())
+        key.update(path.read_bytes())
     key.update(jax.__version__.encode())
     key.update(" ".join(flags).encode())
     key.update(cpu_signature().encode())
-    return cache_dir() / f"{source.stem}-{key.hexdigest()[:20]}.so"
+    return cache_dir() / f"{name or _sources(sources)[0].stem}-{key.hexdigest()[:20]}.so"
 
 
-def build(source: Path, flags: Sequence[str], error: type[NativeBuildError] = NativeBuildError) -> Path:
-    """Compile `source` unless its cached library exists; return the library's path.
+def _compile(cxx: str, command: Sequence[str], what: str, error: type[NativeBuildError]) -> None:
+    try:
+        done = subprocess.run([cxx, *command], capture_output=True, text=True, check=False)
+    except OSError as exc:
+        raise error(f"cannot run the C++ compiler {cxx}: {exc}") from exc
+    if done.returncode != 0:
+        first = next((line for line in done.stderr.splitlines() if "error" in line), done.stderr.strip()[:200])
+        raise error(f"compiling {what} with {cxx} failed: {first}")
+
+
+def _compile_library(cxx: str, flags: Sequence[str], sources: tuple[Path, ...], output: str,
+                     error: type[NativeBuildError]) -> None:
+    """One compiler run for one source; several sources compiled to object files in parallel (one
+    per CPU), then linked with `flags`."""
+    include = ("-I", jax.ffi.include_dir())
+    if len(sources) == 1:
+        _compile(cxx, [*flags, *include, str(sources[0]), "-o", output], sources[0].name, error)
+        return
+    with tempfile.TemporaryDirectory(dir=Path(output).parent) as folder:
+        objects = [str(Path(folder) / f"{i}-{source.stem}.o") for i, source in enumerate(sources)]
+        object_flags = [flag for flag in flags if flag != "-shared"]
+        with ThreadPoolExecutor(max_workers=max(1, min(len(sources), os.cpu_count() or 1))) as pool:
+            runs = [pool.submit(_compile, cxx, [*object_flags, *include, "-c", str(source), "-o", obj], source.name,
+                                error) for source, obj in zip(sources, objects, strict=True)]
+            for run in runs:
+                run.result()
+        _compile(cxx, [*flags, *objects, "-o", output], f"(linking) {' '.join(s.name for s in sources)}", error)
+
+
+def build(sources: Sources, flags: Sequence[str], error: type[NativeBuildError] = NativeBuildError,
+          name: str | None = None) -> Path:
+    """Compile `sources` unless their cached library exists; return the library's path.
 
     Raises `error` (a NativeBuildError) naming the problem: no compiler, a compile error, an
     unwritable cache. Nothing half-written is left in the cache.
     """
     flags = target_flags(flags, error)
-    path = library_path(source, flags)
+    path = library_path(sources, flags, name)
     if path.exists():
         return path
     cxx = compiler()
@@ -131,15 +183,8 @@ def build(source: Path, flags: Sequence[str], error: type[NativeBuildError] = Na
         raise error(f"cannot create the kernel cache {path.parent}: {exc}") from exc
     fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
     os.close(fd)
-    command = [cxx, *flags, "-I", jax.ffi.include_dir(), str(source), "-o", tmp]
     try:
-        try:
-            done = subprocess.run(command, capture_output=True, text=True, check=False)
-        except OSError as exc:
-            raise error(f"cannot run the C++ compiler {cxx}: {exc}") from exc
-        if done.returncode != 0:
-            first = next((line for line in done.stderr.splitlines() if "error" in line), done.stderr.strip()[:200])
-            raise error(f"compiling {source.name} with {cxx} failed: {first}")
+        _compile_library(cxx, flags, _sources(sources), tmp, error)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -147,42 +192,51 @@ def build(source: Path, flags: Sequence[str], error: type[NativeBuildError] = Na
     return path
 
 
-def build_and_register(source: Path, flags: Sequence[str], targets: Mapping[str, str],
-                       error: type[NativeBuildError] = NativeBuildError) -> None:
-    """Build `source` (see `build`), load it and register each FFI target name -> handler symbol
-    with XLA for the CPU. Raises `error` when the library cannot be built or loaded."""
-    path = build(source, flags, error)
+def build_and_register(sources: Sources, flags: Sequence[str], targets: Mapping[str, str],
+                       error: type[NativeBuildError] = NativeBuildError, name: str | None = None,
+                       check: Callable[[ctypes.CDLL], str | None] | None = None) -> None:
+    """Build `sources` (see `build`), load the library, run `check` on it (a message it returns is
+    raised as `error`: the library does not match what the Python side expects) and register each
+    FFI target name -> handler symbol with XLA for the CPU. Raises `error` when the library cannot
+    be built or loaded."""
+    path = build(sources, flags, error, name)
     try:
         library = ctypes.cdll.LoadLibrary(str(path))
-        for name, symbol in targets.items():
-            jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(library, symbol)), platform="cpu")
+        problem = check(library) if check is not None else None
+        if problem is None:
+            for target, symbol in targets.items():
+                jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(library, symbol)), platform="cpu")
     except (OSError, AttributeError) as exc:
         raise error(f"cannot load the native kernel {path.name}: {exc}") from exc
+    if problem is not None:
+        raise error(f"the native kernel {path.name} does not match vsfl: {problem}")
 
 
 class NativeLibrary:
-    """One native kernel: its source, flags, FFI targets and error type; built and registered
-    at most once per process.
+    """One native kernel: its sources, flags, FFI targets, error type, library name and check
+    (see `build_and_register`); built and registered at most once per process.
 
     `available()` answers whether it can run here (warning once, in one line, when it cannot:
     "<description> is unavailable (<why>); <fallback>"); `require()` raises the error instead.
     """
 
-    def __init__(self, source: Path, flags: Sequence[str], targets: Mapping[str, str],
-                 error: type[NativeBuildError], description: str, fallback: str):
-        self.source, self.flags, self.targets = source, tuple(flags), dict(targets)
+    def __init__(self, sources: Sources, flags: Sequence[str], targets: Mapping[str, str],
+                 error: type[NativeBuildError], description: str, fallback: str, name: str | None = None,
+                 check: Callable[[ctypes.CDLL], str | None] | None = None):
+        self.sources, self.flags, self.targets = _sources(sources), tuple(flags), dict(targets)
         self.error, self.description, self.fallback = error, description, fallback
+        self.name, self.check = name, check
         self._registered = False
         self._available: bool | None = None
 
     def build(self) -> Path:
         """Compile unless the cached library exists; return its path (see `build`)."""
-        return build(self.source, self.flags, self.error)
+        return build(self.sources, self.flags, self.error, self.name)
 
     def require(self) -> None:
         """Build and register the kernel, raising the library's error if that is impossible."""
         if not self._registered:
-            build_and_register(self.source, self.flags, self.targets, self.error)
+            build_and_register(self.sources, self.flags, self.targets, self.error, self.name, self.check)
             self._registered = True
 
     def instruction_set(self) -> str:

@@ -1,8 +1,14 @@
 """The PPO update of one rollout: `update_epochs` passes over the batch in `num_minibatches`
 shuffled minibatches, stopping early (the remaining epochs skipped under `lax.cond`, which is a
-mask under a vmap over seeds) once an epoch's mean approximate KL exceeds `target_kl`."""
+mask under a vmap over seeds) once an epoch's mean approximate KL exceeds `target_kl`.
+
+The minibatch permutation is a function chosen once, when the update is made
+(`make_update(..., permutation=...)`; `shuffled_indices` unless another is given), as the
+networks' kernel is chosen once when they are made."""
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -67,10 +73,15 @@ def shuffled_indices(key: jax.Array, n: int) -> jnp.ndarray:
     return (_unfmix32(_unfmix32(jnp.sort(hashed)) ^ k[1]) ^ k[0]).astype(jnp.int32)
 
 
-def make_update(config: PPOConfig, networks: Networks):
+Permutation = Callable[[jax.Array, int], jnp.ndarray]
+"""(key, n) -> a permutation of range(n), int32 [n]: the order of an epoch's samples."""
+
+
+def make_update(config: PPOConfig, networks: Networks, permutation: Permutation = shuffled_indices):
     """Build `update(runner, key, batch) -> (runner, metrics)`: the gradient steps of one training
     iteration (the runner's `train_iterations` is this iteration's index; the caller increments
-    it). metrics: `losses/...` scalars averaged over the minibatches of the epochs that ran."""
+    it). metrics: `losses/...` scalars averaged over the minibatches of the epochs that ran.
+    `permutation` orders each epoch's samples before they are cut into minibatches."""
     optimizer = make_optimizer(config)
     num_minibatches, minibatch_size = config.num_minibatches, config.minibatch_size
 
@@ -99,7 +110,7 @@ def make_update(config: PPOConfig, networks: Networks):
             return (params, opt_state), (terms, optax.tree.norm(grads))
 
         def run_epoch(params, opt_state, epoch_key, epoch):
-            order = shuffled_indices(epoch_key, batch.actions.shape[0])
+            order = permutation(epoch_key, batch.actions.shape[0])
             minibatches = jax.tree.map(
                 lambda x: jnp.take(x, order, axis=0).reshape((num_minibatches, minibatch_size) + x.shape[1:]), batch)
             slots = first_slot + epoch * num_minibatches + jnp.arange(num_minibatches)

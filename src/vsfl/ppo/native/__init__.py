@@ -1,4 +1,6 @@
-"""The CPU kernel of the policy networks' towers, built from `towers.cc` on first use.
+"""The CPU kernel of the policy networks' towers, built on first use from the C++ sources in this
+folder (one job each, listed in `calls.h`: SIMD helpers, encoders, distinct rows, the whole-tower
+forward, dense-layer gradients, FFI bindings), compiled together into one library.
 
 `vsfl.ppo.networks.Tower` computes its 144 encoder features (the object encoder 9 -> 32 -> 16 over
 the 12 object rows, pooled as [sum, max] over the rows that are not all zero, and the action
@@ -17,26 +19,32 @@ encoder 2 -> 8 -> 16 over the 7 action rows, in slot order) two ways:
 
 For training, `dense_grads` computes a dense layer's weight gradients (x^T g and the column sums
 of g) in one call, faster than XLA:CPU's x^T g over a minibatch of 4,096 samples
-(`vsfl.ppo.networks.hidden_affine` uses it for MLP layers without tanh), and `tanh_dense_bwd` the
-whole backward of a tanh layer (`networks.tanh_affine`, the default MLP layers): the
-pre-activation gradient g (1 - y^2) is formed per block of samples in cache and feeds the weight
-gradients and the input gradient (g (1 - y^2)) @ kernel^T, a little faster per update than
-XLA's input-gradient product and tanh-derivative pass with `dense_grads` (benchmarks/RESULTS.md).
+(`vsfl.ppo.network_kernel.hidden_affine` uses it for MLP layers without tanh), and
+`tanh_dense_bwd` the whole backward of a tanh layer (`network_kernel.tanh_affine`, the default
+MLP layers): the pre-activation gradient g (1 - y^2) is formed per block of samples in cache and
+feeds the weight gradients and the input gradient (g (1 - y^2)) @ kernel^T, a little faster per
+update than XLA's input-gradient product and tanh-derivative pass with `dense_grads`
+(benchmarks/RESULTS.md).
 
 For acting, `tower_forward` computes a whole tower (encoders, MLP, head) in one call, forward
 only; faster than XLA at the rollout's batch of 64 (benchmarks/RESULTS.md).
 
-The native kernel has the default encoder widths (32, 16, 8, 16) compiled in; other widths use
-"xla". Both functions compose with jit and any nesting of vmap (one set of weights per vmapped
-group: several seeds run in one call); `encode` also with grad. Its gradient is deterministic
-(chunks of samples are summed in a fixed order). The observation gets no gradient.
+The native kernel has the default encoder widths (32, 16, 8, 16) compiled in (`WIDTHS`; the
+library reports the widths and observation layout it was compiled for, and loading it fails with
+NativeEncoderError when they are not `COMPILED_SHAPE`); other widths use "xla", chosen once when
+the networks are made (`vsfl.ppo.network_kernel`); `encode` refuses weights of other widths.
+
+Every function composes with jit and any nesting of vmap (one set of weights per vmapped group:
+several seeds run in one call); `encode` also with grad. Its gradient is deterministic (chunks of
+samples are summed in a fixed order). The observation gets no gradient.
 
 Building needs a C++17 compiler, as for `vsfl.physics.native` (`vsfl.native_build`); without one,
-`available()` is False, a one-line warning says why, and the XLA encoders are used.
+`available()` is False, a one-line warning says why, and "auto" chooses the XLA kernel.
 """
 
 from __future__ import annotations
 
+import ctypes
 import functools
 from pathlib import Path
 
@@ -48,22 +56,38 @@ from vsfl import native_build
 from vsfl.constants import MAX_OBJECTS, NUM_ACTIONS, OBJECT_FEATURES, OBSERVATION_SIZE
 from vsfl.native_build import NativeBuildError
 
-SOURCE = Path(__file__).with_name("towers.cc")
+SOURCES = tuple(Path(__file__).with_name(name) for name in ("encoders.cc", "distinct_rows.cc", "tower.cc", "dense.cc",
+                                                            "ffi.cc"))
+"""The C++ sources of the kernel (their headers, `*.h` in the same folder, are in the cache key too)."""
 TARGETS = {"vsfl_distinct_rows": "VsflDistinctRows", "vsfl_encode": "VsflEncode", "vsfl_encode_bwd": "VsflEncodeBwd",
            "vsfl_tower_forward": "VsflTowerForward", "vsfl_dense_grads": "VsflDenseGrads",
            "vsfl_tanh_dense_bwd": "VsflTanhDenseBwd"}
 COMPILE_FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno")
 WIDTHS = (32, 16, 8, 16)
-"""(object_hidden, object_embed, action_hidden, action_embed) compiled into the kernel."""
+"""(object_hidden, object_embed, action_hidden, action_embed) compiled into the kernel (encoders.h)."""
 FEATURES = 2 * WIDTHS[1] + NUM_ACTIONS * WIDTHS[3]
+COMPILED_SHAPE = (MAX_OBJECTS, OBJECT_FEATURES, NUM_ACTIONS, *WIDTHS)
+"""What the library must report it was compiled for (`VsflCompiledShape`): object rows, floats per
+object row, action rows, then `WIDTHS`."""
 
 
 class NativeEncoderError(NativeBuildError):
     """The native encoder kernel cannot be built or loaded (the message says why, in one line)."""
 
 
-_LIBRARY = native_build.NativeLibrary(SOURCE, COMPILE_FLAGS, TARGETS, NativeEncoderError,
-                                      "the native CPU network kernel", "using the XLA encoders")
+def _compiled_shape_problem(library: ctypes.CDLL) -> str | None:
+    """None when the library was compiled for `COMPILED_SHAPE`, else what differs (one line)."""
+    shape = (ctypes.c_int32 * len(COMPILED_SHAPE))()
+    library.VsflCompiledShape(shape)
+    if tuple(shape) == COMPILED_SHAPE:
+        return None
+    return (f"it was compiled for (object rows, features, action rows, encoder widths) {tuple(shape)}, but "
+            f"vsfl.ppo.native expects {COMPILED_SHAPE}: change encoders.h and native.WIDTHS together")
+
+
+_LIBRARY = native_build.NativeLibrary(SOURCES, COMPILE_FLAGS, TARGETS, NativeEncoderError,
+                                      "the native CPU network kernel", "using the XLA encoders", name="towers",
+                                      check=_compiled_shape_problem)
 build = _LIBRARY.build
 """Compile the kernel unless the cached library exists; return its path (NativeEncoderError
 names the problem otherwise)."""
@@ -90,7 +114,7 @@ def _weight_shapes() -> tuple:
 
 
 def distinct_rows(obs: jnp.ndarray) -> tuple:
-    """The distinct-row residuals of observations [..., B, 122] (towers.cc, "Distinct rows"):
+    """The distinct-row residuals of observations [..., B, 122] (distinct_rows.h):
     (object_id [..., B, 12], object_src [..., B * 12], action_id [..., B], action_src [..., B],
     counts [..., 2]), int32. A pure function of obs: the actor's and the critic's encoders call it
     on the same minibatch, and XLA computes it once."""
@@ -141,10 +165,14 @@ def encode(weights: tuple, obs: jnp.ndarray, relu: bool = False) -> jnp.ndarray:
     weights: (object_1 kernel [9, 32], object_1 bias [32], object_2 kernel [32, 16], object_2 bias
     [16], action_1 kernel [2, 8], action_1 bias [8], action_2 kernel [8, 16], action_2 bias [16]),
     the flax `Dense` parameters of the tower. relu: the activation is relu (else tanh).
-    Features: [sum pool 16, max pool 16, 7 action encodings x 16], as `networks._encode_at_once`.
+    Features: [sum pool 16, max pool 16, 7 action encodings x 16], as `network_kernel.XlaKernel.encode`.
     """
     if obs.shape[-1] != OBSERVATION_SIZE:
         raise ValueError(f"observation must have {OBSERVATION_SIZE} floats on its last axis, got {obs.shape}")
+    shapes = tuple(tuple(np.shape(w)) for w in weights)
+    if shapes != tuple(s.shape for s in _weight_shapes()):
+        raise ValueError(f"the native encoders have the compiled widths {WIDTHS}: weights of shapes "
+                         f"{tuple(s.shape for s in _weight_shapes())}, got {shapes}")
     require()
     lead = obs.shape[:-1]
     flat = obs.reshape((-1, OBSERVATION_SIZE)).astype(jnp.float32)
