@@ -157,9 +157,6 @@ std::vector<DistinctRange> DistinctRanges(const std::vector<DistinctRows>& d, bo
   return ranges;
 }
 
-// Reads the distinct-row residuals of `groups` x `samples` samples, checking their sizes and that
-// every count, id and source is in range, so that residuals that did not come from
-// FindDistinctRows for these observations are an error, not an out-of-bounds read.
 ffi::Error ReadDistinctRows(int64_t groups, int64_t samples, ffi::Buffer<ffi::S32>& object_id,
                             ffi::Buffer<ffi::S32>& object_src, ffi::Buffer<ffi::S32>& action_id,
                             ffi::Buffer<ffi::S32>& action_src, ffi::Buffer<ffi::S32>& counts,

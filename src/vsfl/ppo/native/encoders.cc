@@ -373,7 +373,6 @@ void EncodeDistinct(ffi::ThreadPool& pool, bool relu, const std::vector<Weights>
 
 }  // namespace
 
-// Checks the observation and encoder shapes, then loads every group's encoder weights.
 ffi::Error ReadEncoders(ffi::Buffer<ffi::F32>& obs, ffi::Buffer<ffi::F32>& w1, ffi::Buffer<ffi::F32>& b1,
                         ffi::Buffer<ffi::F32>& w2, ffi::Buffer<ffi::F32>& b2, ffi::Buffer<ffi::F32>& a1,
                         ffi::Buffer<ffi::F32>& c1, ffi::Buffer<ffi::F32>& a2, ffi::Buffer<ffi::F32>& c2, Layout& l,
