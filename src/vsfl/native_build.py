@@ -212,10 +212,16 @@ class NativeLibrary:
 def requested_kernel(requested: str, env_var: str, choices: Sequence[str], error: type[Exception],
                      what: str, field: str) -> str:
     """A kernel choice as the user made it: "auto" is replaced by `$env_var` when that is set;
-    a name that is not one of `choices` raises `error` ("unknown <what> kernel ...")."""
+    a name that is not one of `choices` raises `error` ("unknown <what> kernel ..."), and so
+    does "native" when JAX's default backend is not the CPU (a GPU: the native kernels are
+    CPU code; "auto" then means the XLA kernels)."""
     if requested == "auto":
         requested = os.environ.get(env_var, "auto").strip().lower() or "auto"
     if requested not in choices:
         raise error(f"unknown {what} kernel {requested!r} (from {env_var} or {field}); choose one of "
                     f"{', '.join(choices)}")
+    backend = jax.default_backend()
+    if requested == "native" and backend != "cpu":
+        raise error(f"the native {what} kernel (from {env_var} or {field}) runs on the CPU backend only, and this "
+                    f"process computes on {backend}: choose auto or xla")
     return requested

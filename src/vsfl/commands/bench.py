@@ -6,6 +6,7 @@ the same run and their ratio; the measurements themselves are in `vsfl.bench`.
     vsfl bench ground   grounding speed of the random policy (simulation only)
     vsfl bench train    PPO training speed per phase vs SB3 + iphyre
     vsfl bench run      a whole cpu-preset run vs its PPO updates alone and SB3 on vsfl's env
+    vsfl bench lanes    training agent-steps/s of 1, 8, 24 vmapped lanes (Table C.1; a GPU's figure)
 """
 
 from __future__ import annotations
@@ -194,10 +195,49 @@ def bench_run(
         json_out.write_text(json.dumps(results, indent=2))
 
 
+def bench_lanes(
+    lanes: str = typer.Option("1,8,24", help="Comma-separated lane counts (seeds vmapped in one program)."),
+    method: str = typer.Option("dr", help="Curriculum method of the lanes."),
+    preset: str = typer.Option("paper", help="Sizes of a lane: paper (Table C.1), cpu or tiny."),
+    chunks: int = typer.Option(1, min=1, help="Timed chunks per lane count (after the first, which compiles)."),
+    json_out: Path = typer.Option(None, "--json", help="Also write the figures to this JSON file."),
+    plot: Path = typer.Option(None, help="Also draw agent-steps/s against lanes into this PNG."),
+) -> None:
+    """Training agent-steps/s of L lanes of one method in the chunk program `vsfl train` runs, for
+    each L, and the thesis' grid (720 M agent-steps) projected from the largest."""
+    from rich.console import Console
+
+    from vsfl.bench.lanes import format_report, measure_lanes, plot_lanes
+    from vsfl.errors import UserError
+
+    try:
+        counts = tuple(int(n) for n in lanes.split(","))
+    except ValueError:
+        raise UserError(f"--lanes: expected comma-separated integers, got {lanes!r}") from None
+    if not counts or any(n < 1 for n in counts):
+        raise UserError("--lanes: lane counts must be >= 1")
+    from vsfl.curriculum.registry import METHODS
+    from vsfl.experiments.presets import get_preset
+
+    if method not in METHODS:
+        raise UserError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
+    get_preset(preset)
+    console = Console()
+    with console.status("measuring...") as status:
+        result = measure_lanes(counts, method=method, preset=preset, chunks=chunks, log=lambda m: status.update(m))
+    for line in format_report(result):
+        console.print(line, markup=False, highlight=False, soft_wrap=True)
+    if json_out:
+        json_out.write_text(json.dumps(result, indent=2) + "\n")
+    if plot:
+        plot_lanes(result, plot)
+
+
 def register_bench(bench_app: typer.Typer) -> None:
     bench_app.command("sim")(bench_sim)
     bench_app.command("parity")(bench_parity)
     bench_app.command("ground")(bench_ground)
     bench_app.command("train")(bench_train)
     bench_app.command("run")(bench_run)
+    bench_app.command("lanes")(bench_lanes)
     simulation_only("bench sim", "bench parity", "bench ground")

@@ -3,6 +3,7 @@
     vsfl train --method dr|plr|accel|sfl|v-uniform|v-plr|v-accel|v-sfl [--pool POOL] --steps N
                --seeds S --out RUN_DIR [--preset cpu|paper|tiny] [--resume] [--eval-every K]
                [--eval-suites S,S|none] [--eval-levels PATH] [--eval-episodes E] [--lr LR]
+    vsfl train --method M,M,... --seeds S --out GRID_DIR ...   (a grid: GRID_DIR/<method>/ per method)
     vsfl eval RUN_DIR|CKPT [--suite S ...] [--levels PATH ...] [--episodes 20] [--greedy] [--out DIR]
     vsfl finetune --from RUN_DIR|CKPT|scratch --levels SUITE[,SUITE]|PATH --steps N --out DIR
                [--mode multi|single] [--critic-from RUN_DIR] [--preset cpu] [--resume]
@@ -53,8 +54,9 @@ def _check_same(stored, given, option: str, run_dir: Path) -> None:
 
 
 def train(
-    method: Annotated[str | None, typer.Option(help="dr, plr, accel, sfl, v-uniform, v-plr, v-accel or v-sfl.")] = None,
-    out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder (created; a folder holding the same run is resumed).")] = None,
+    method: Annotated[str | None, typer.Option(help="dr, plr, accel, sfl, v-uniform, v-plr, v-accel or v-sfl; several, "
+                                                    "comma-separated: a grid, one run folder per method under --out, all in one program.")] = None,
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="Run folder, or grid folder (created; a folder holding the same run is resumed).")] = None,
     steps: Annotated[int | None, typer.Option(help="Training agent-steps per seed (default: the preset's).", callback=POSITIVE)] = None,
     seeds: Annotated[int | None, typer.Option(help="Seeds 0..S-1, vmapped in one process [default: 1].", callback=POSITIVE)] = None,
     pool: Annotated[str | None, typer.Option(help="Level pool of a v- method (default: the shipped pool).")] = None,
@@ -74,26 +76,57 @@ def train(
 ) -> None:
     """Train a policy with a curriculum method until the training-step budget is spent.
 
-    Several seeds run vmapped in one process; zero-shot success on the test suites is written to
+    Several seeds run vmapped in one process; several methods (--method dr,sfl,...) make a
+    grid: one run folder per method under --out, every method's chunk in one jitted program; zero-shot success on the test suites is written to
     RUN_DIR/eval.jsonl every --eval-every iterations, metrics to RUN_DIR/metrics.jsonl,
     checkpoints to RUN_DIR/checkpoints/. Steps spent only on scoring levels (PLR's new levels,
     SFL's success estimates) are counted apart from the training steps.
     """
-    from vsfl.experiments import train_run
+    from vsfl.experiments import grid, train_run
 
     if out is None:
         raise UserError("--out RUN_DIR is required")
     train_run.check_run_folder(out)
     console = _console()
+    given = dict(method=method, preset=preset, steps=steps, seeds=seeds, pool=pool, lr=lr, eval_every=eval_every,
+                 eval_suites=eval_suites, eval_levels=eval_levels, eval_episodes=eval_episodes, lanes=lanes,
+                 curriculum=curriculum)
+    if (method is not None and "," in method) or grid.is_grid(out):
+        requests = _grid_requests(out, resume, given, console)
+    else:
+        requests = [_run_request(out, resume, given, console)]
+    for request in requests:
+        spec, level_pool, config = request.spec, request.pool, request.spec.ppo
+        pool_note = "" if level_pool is None else f", pool {spec.pool['path']} ({level_pool.size} levels, hash {spec.pool['hash']})"
+        console.print(f"{'resuming' if request.resume else 'training'} {spec.method} ({spec.preset} preset): "
+                      f"{config.total_timesteps:,} training steps x {len(spec.seeds)} seed(s), "
+                      f"{config.num_envs} envs x {config.num_steps} steps per iteration{pool_note}")
+    results = train_run.train_all(requests, progress=not quiet, stop_after_chunks=stop_after_chunks,
+                                  console=console, tensorboard=tensorboard)
+    for request, (_, finished) in zip(requests, results, strict=True):
+        console.print(f"{'finished' if finished else 'stopped (resume with --resume)'}: {request.run_dir}")
+
+
+def _run_request(out: Path, resume: bool, given: dict, console):
+    """The run `vsfl train` makes of its options in `out`: a fresh run, the same command again
+    (its run.json matches: resumed, or restarted before its first checkpoint) or `--resume`
+    (the stored settings; options given again must agree)."""
+    from vsfl.experiments import train_run
+
+    def resolve():
+        seeds = given["seeds"]
+        return train_run.resolve_spec(
+            given["method"], preset=given["preset"] or "cpu", steps=given["steps"], seeds=1 if seeds is None else seeds,
+            pool=given["pool"], lr=given["lr"], eval_every=given["eval_every"],
+            eval_suites=_suites_option(given["eval_suites"]), eval_levels=given["eval_levels"],
+            eval_episodes=given["eval_episodes"], lane_mode=given["lanes"] or "vmap", curriculum=given["curriculum"])
+
     restart = False
     fresh = None
     if not resume and (out / train_run.RUN_FILE).is_file():
         # The same command run again (after a kill): continue the run when its run.json matches.
         train_run.load_run(out)  # a training run's folder at all
-        fresh = train_run.resolve_spec(
-            method, preset=preset or "cpu", steps=steps, seeds=1 if seeds is None else seeds, pool=pool, lr=lr,
-            eval_every=eval_every, eval_suites=_suites_option(eval_suites), eval_levels=eval_levels,
-            eval_episodes=eval_episodes, lane_mode=lanes or "vmap", curriculum=curriculum)
+        fresh = resolve()
         changed = train_run.differences(out, fresh[0])
         if changed:
             shown = "; ".join(changed[:3]) + ("; ..." if len(changed) > 3 else "")
@@ -111,33 +144,63 @@ def train(
                           soft_wrap=True, highlight=False, markup=False)
     if resume:
         spec, level_pool = train_run.load_run(out)
-        _check_same(spec.method, method, "--method", out)
-        _check_same(spec.preset, preset, "--preset", out)
-        _check_same(len(spec.seeds), seeds, "--seeds", out)
-        if steps is not None:
+        _check_same(spec.method, given["method"], "--method", out)
+        _check_same(spec.preset, given["preset"], "--preset", out)
+        _check_same(len(spec.seeds), given["seeds"], "--seeds", out)
+        if given["steps"] is not None:
             from vsfl.experiments.presets import budget_config
 
-            _check_same(spec.ppo.total_timesteps, budget_config(spec.ppo, steps).total_timesteps, "--steps", out)
-        _check_same(spec.ppo.learning_rate, lr, "--lr", out)
-        _check_same(spec.lane_mode, lanes, "--lanes", out)
-        if pool is not None and spec.pool is not None:
-            _check_same(spec.pool["path"], pool, "--pool", out)
+            _check_same(spec.ppo.total_timesteps, budget_config(spec.ppo, given["steps"]).total_timesteps, "--steps",
+                        out)
+        _check_same(spec.ppo.learning_rate, given["lr"], "--lr", out)
+        _check_same(spec.lane_mode, given["lanes"], "--lanes", out)
+        if given["pool"] is not None and spec.pool is not None:
+            _check_same(spec.pool["path"], given["pool"], "--pool", out)
     elif fresh is not None:
         spec, level_pool = fresh
     else:
-        spec, level_pool = train_run.resolve_spec(
-            method, preset=preset or "cpu", steps=steps, seeds=1 if seeds is None else seeds, pool=pool, lr=lr,
-            eval_every=eval_every, eval_suites=_suites_option(eval_suites), eval_levels=eval_levels,
-            eval_episodes=eval_episodes, lane_mode=lanes or "vmap", curriculum=curriculum)
-    config = spec.ppo
-    pool_note = "" if level_pool is None else f", pool {spec.pool['path']} ({level_pool.size} levels, hash {spec.pool['hash']})"
-    console.print(f"{'resuming' if resume else 'training'} {spec.method} ({spec.preset} preset): "
-                  f"{config.total_timesteps:,} training steps x {len(spec.seeds)} seed(s), "
-                  f"{config.num_envs} envs x {config.num_steps} steps per iteration{pool_note}")
-    _, finished = train_run.train(spec, level_pool, out, resume=resume, progress=not quiet,
-                                  stop_after_chunks=stop_after_chunks, console=console, tensorboard=tensorboard,
-                                  restart=restart)
-    console.print(f"{'finished' if finished else 'stopped (resume with --resume)'}: {out}")
+        spec, level_pool = resolve()
+    return train_run.RunRequest(spec, level_pool, out, resume, restart)
+
+
+def _grid_requests(out: Path, resume: bool, given: dict, console):
+    """The runs of a grid (`--method a,b,...`, or `--out` a grid folder): one `_run_request` per
+    method in `out/<method>`; --pool goes to the pool methods and each --curriculum KEY=VALUE to
+    the methods whose config has KEY."""
+    import dataclasses
+
+    from vsfl.curriculum.registry import CONFIG_TYPES, POOL_METHODS
+    from vsfl.experiments import grid
+
+    if given["method"] is not None:
+        methods = grid.parse_methods(given["method"])
+    elif grid.is_grid(out):
+        methods = grid.read_methods(out)
+    else:
+        raise UserError(f"--method is required: one or more (comma-separated) of {', '.join(CONFIG_TYPES)}")
+    grid.check_grid_folder(out, methods)
+    if resume and not grid.is_grid(out):
+        raise UserError(f"nothing to resume in {out}: it holds no {grid.GRID_FILE} (not a grid folder)")
+    if given["pool"] is not None and not set(methods) & set(POOL_METHODS):
+        raise UserError(f"--pool is for the pool methods ({', '.join(POOL_METHODS)}), none of which is in the grid")
+    options = given["curriculum"] or []
+    for option in options:
+        key = option.partition("=")[0].strip()
+        if not any(key in {f.name for f in dataclasses.fields(CONFIG_TYPES[m])} for m in methods):
+            raise UserError(f"--curriculum {key}: not a field of any method's config in the grid "
+                            f"({', '.join(methods)})")
+    requests = []
+    for method in methods:
+        fields = {f.name for f in dataclasses.fields(CONFIG_TYPES[method])}
+        mine = dict(given, method=method, pool=given["pool"] if method in POOL_METHODS else None,
+                    curriculum=[o for o in options if o.partition("=")[0].strip() in fields] or None)
+        run_dir = grid.run_dir_of(out, method)
+        if resume and not (run_dir / "run.json").is_file():
+            raise UserError(f"cannot resume {run_dir}: it holds no run yet; run the grid's command again "
+                            "(without --resume) to start it")
+        requests.append(_run_request(run_dir, resume, mine, console))
+    grid.write_grid_file(out, methods)
+    return requests
 
 
 def evaluate(
@@ -238,16 +301,17 @@ def finetune(
 
 
 def plot(
-    runs: Annotated[list[Path], typer.Argument(metavar="RUN_DIR...", help="Training and fine-tuning run folders.")],
+    runs: Annotated[list[Path], typer.Argument(metavar="RUN_DIR...", help="Training and fine-tuning run folders (a grid folder: its runs).")],
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for the PNGs and summary.md.")] = None,
     label: Annotated[list[str] | None, typer.Option(help="Legend label per run, in order (repeatable).")] = None,
 ) -> None:
     """Zero-shot curves and box plots (Figures 5.3, 5.4), fine-tuning curves (5.6, 5.7, 5.8)."""
+    from vsfl.experiments.grid import expand_runs
     from vsfl.experiments.plots import make_plots
 
     if out is None:
         raise UserError("--out DIR is required")
-    written = make_plots(runs, out, label)
+    written = make_plots(expand_runs(runs), out, label)
     print((out / "summary.md").read_text(), end="")
     _console().print("wrote " + ", ".join(str(p) for p in written))
 

@@ -166,8 +166,10 @@ def _frozen_step(program: Program):
     return iteration
 
 
-def chunk_function(program: Program, devices: int):
-    """jit/pmap of `(state [lanes], start) -> (state, metrics [lanes, chunk])`."""
+def lanes_function(program: Program):
+    """`(state [lanes], start) -> (state, metrics [lanes, chunk])` of one program, unjitted:
+    `iterations_per_chunk` frozen iterations (`lax.scan`) of every lane, the lanes vmapped or
+    one after another (`Program.lane_mode`), the iteration index `start + i` unbatched."""
     length = program.config.iterations_per_chunk
     iteration = _frozen_step(program)
 
@@ -175,29 +177,56 @@ def chunk_function(program: Program, devices: int):
         return jax.lax.scan(iteration, state, start + jnp.arange(length, dtype=jnp.int32))
 
     if program.lane_mode == "vmap":
-        lanes = jax.vmap(one_lane, in_axes=(0, None))
-    elif program.lane_mode == "map":
+        return jax.vmap(one_lane, in_axes=(0, None))
+    if program.lane_mode == "map":
         def lanes(state, start):
             return jax.lax.map(lambda s: one_lane(s, start), state)
-    else:
-        raise UserError(f"unknown lane mode {program.lane_mode!r}; known: vmap, map")
-    if devices <= 1:
-        return jax.jit(lanes)
-    sharded = jax.pmap(lanes, in_axes=(0, None))
 
-    def run(state, start):
-        split = jax.tree.map(lambda x: x.reshape((devices, x.shape[0] // devices) + x.shape[1:]), state)
-        state, metrics = sharded(split, start)
+        return lanes
+    raise UserError(f"unknown lane mode {program.lane_mode!r}; known: vmap, map")
+
+
+def grid_chunk_function(programs: Sequence[Program], devices: int):
+    """jit/pmap of `(states, starts) -> (states, metrics)`, tuples with one entry per program:
+    every program's chunk (`lanes_function`) in ONE XLA program, each from its own iteration
+    index. The programs share nothing, so each one's result is what it computes alone (tested).
+    With `devices` > 1 every program's lanes are split evenly over the devices (`pmap`; each
+    program's lane count must divide by `devices`)."""
+    parts = [lanes_function(p) for p in programs]
+
+    def grid(states, starts):
+        outputs = [part(state, start) for part, state, start in zip(parts, states, starts, strict=True)]
+        return tuple(o[0] for o in outputs), tuple(o[1] for o in outputs)
+
+    if devices <= 1:
+        return jax.jit(grid)
+    sharded = jax.pmap(grid, in_axes=(0, None))
+
+    def run(states, starts):
+        split = jax.tree.map(lambda x: x.reshape((devices, x.shape[0] // devices) + x.shape[1:]), states)
+        states, metrics = sharded(split, starts)
         merge = lambda x: x.reshape((x.shape[0] * x.shape[1],) + x.shape[2:])
-        return jax.tree.map(merge, state), jax.tree.map(merge, metrics)
+        return jax.tree.map(merge, states), jax.tree.map(merge, metrics)
 
     return run
 
 
-def lane_devices(lanes: int) -> int:
-    """Devices the lanes are sharded over: all local devices when they divide the lanes evenly."""
+def chunk_function(program: Program, devices: int):
+    """jit/pmap of `(state [lanes], start) -> (state, metrics [lanes, chunk])`: the grid of one."""
+    run = grid_chunk_function([program], devices)
+
+    def one(state, start):
+        states, metrics = run((state,), (start,))
+        return states[0], metrics[0]
+
+    return one
+
+
+def lane_devices(*lane_counts: int) -> int:
+    """Devices the lanes are sharded over: all local devices when they divide every program's
+    lane count evenly, else one."""
     devices = jax.local_device_count()
-    return devices if devices > 1 and lanes % devices == 0 else 1
+    return devices if devices > 1 and all(n % devices == 0 for n in lane_counts) else 1
 
 
 def metric_lines(metrics: dict[str, np.ndarray], lanes: Sequence[dict], start: int) -> list[dict]:
@@ -221,6 +250,20 @@ def progress_of(state: TrainState) -> dict[str, list[int]]:
             ("train_steps", "score_steps", "train_iterations")}
 
 
+@dataclasses.dataclass
+class LoopRun:
+    """One run folder of `run_grid`: its program and what the loop calls around it (the
+    arguments of `run_loop` that belong to one run; see there)."""
+
+    program: Program
+    run_dir: Path
+    resume: bool = False
+    run_info: dict | None = None
+    on_chunk: Callable[[TrainState, int, bool], None] | None = None
+    extra_logs: Sequence[str] = ()
+    on_resume: Callable[[int], None] | None = None
+
+
 def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run_info: dict | None = None,
              on_chunk: Callable[[TrainState, int, bool], None] | None = None, progress: bool = True,
              stop_after_chunks: int | None = None, label: str = "train",
@@ -228,7 +271,8 @@ def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run
              on_resume: Callable[[int], None] | None = None,
              checkpoint_every_s: float = 0.0) -> tuple[TrainState, bool]:
     """Run (or resume) `program` in `run_dir` until every lane has trained `num_iterations`
-    iterations. Returns (final state with a lane axis, finished).
+    iterations. Returns (final state with a lane axis, finished). The grid of one run
+    (`run_grid`).
 
     on_chunk(state, iterations_run, finished) runs before the first chunk of a fresh run
     (iterations_run 0) and after every chunk, before its checkpoint is written. `stop_after_chunks` stops after that many chunks of
@@ -244,95 +288,185 @@ def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run
     whose parameters, optimiser state or training loss are not finite stops the run with a
     `TrainingDiverged` error before its hook and its checkpoint: the last checkpoint written
     stays the last good one."""
-    config = program.config
-    run_dir = Path(run_dir)
-    timing = RunTiming(run_dir, resume=resume)
-    setup_started = time.perf_counter()
-    run_info = {**(run_info or {}), "lanes": program.lanes}
-    initial = program.initial_state()
-    existing = checkpoint.latest_iteration(run_dir)
-    if resume:
-        if existing is None:
-            raise UserError(f"nothing to resume in {run_dir}: it holds no checkpoint")
+    run = LoopRun(program=program, run_dir=Path(run_dir), resume=resume, run_info=run_info, on_chunk=on_chunk,
+                  extra_logs=extra_logs, on_resume=on_resume)
+    return run_grid([run], progress=progress, stop_after_chunks=stop_after_chunks, label=label, note=note,
+                    checkpoint_every_s=checkpoint_every_s)[0]
 
-        def same_run(stored: PPOConfig, stored_info: dict) -> None:
-            if stored != config:
-                changed = sorted(k for k, v in config.to_dict().items() if stored.to_dict().get(k) != v)
-                raise UserError(f"cannot resume {run_dir}: its PPO config differs in {', '.join(changed)}")
-            if stored_info.get("lanes") != program.lanes:
-                raise UserError(f"cannot resume {run_dir}: it was run with lanes {stored_info.get('lanes')}")
 
-        state, done, _, _ = checkpoint.resume_from(run_dir, checkpoint.abstract_of(initial), check=same_run,
-                                                   note=note)
-        if on_resume is not None:
-            on_resume(done)
-        for name in (METRICS_FILE, *extra_logs):
-            truncate_jsonl(run_dir / name, done)
-    else:
-        if existing is not None:
-            raise UserError(f"{run_dir} already holds a run (checkpoint {existing}); use --resume or another folder")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        for name in (METRICS_FILE, *extra_logs):
-            (run_dir / name).write_text("")
-        state, done = initial, 0
-        timing.add("setup", time.perf_counter() - setup_started)
-        setup_started = None
-        if on_chunk is not None:
-            with timing.phase("first_evaluation"):
-                on_chunk(state, 0, False)
+class _Member:
+    """A `LoopRun` inside `run_grid`: its state, iterations run, logs, timing and checks."""
 
-    if setup_started is not None:
-        timing.add("setup", time.perf_counter() - setup_started)
-    evaluated = not resume  # a fresh run's first hook call (iteration 0) compiled the evaluator
-    lanes = len(program.lanes)
-    run_chunk = chunk_function(program, lane_devices(lanes))
-    budget = config.num_iterations * config.batch_size * lanes
-    finished = min(progress_of(state)["train_iterations"]) >= config.num_iterations
-    chunks_run = 0
-    last_checkpoint = time.perf_counter()
-    with training_progress(progress, label) as bar, open(run_dir / METRICS_FILE, "a") as log:
-        counters = progress_of(state)
-        trained = sum(counters["train_steps"])
-        task = bar.add_task(label, total=budget, completed=trained, rate="")
-        while not finished and (stop_after_chunks is None or chunks_run < stop_after_chunks):
-            started = time.perf_counter()
-            before = counters
-            state, metrics = run_chunk(state, jnp.asarray(done, jnp.int32))
-            host = jax.device_get(metrics)
-            elapsed = time.perf_counter() - started
-            timing.add("chunks" if chunks_run else "first_chunk", elapsed)
-            host_started = time.perf_counter()
-            log.writelines(json.dumps(line) + "\n" for line in metric_lines(host, program.lanes, done))
-            log.flush()
-            problem = non_finite_problem(state, host, before["train_iterations"], program.lanes, done)
-            if problem is not None:
-                last = checkpoint.latest_iteration(run_dir)
-                kept = (f"the last good checkpoint is step {last} in {run_dir}" if last is not None
-                        else "no checkpoint was written")
-                raise TrainingDiverged(f"training diverged: {problem}; stopped without saving iterations {done + 1}-"
-                                       f"{done + config.iterations_per_chunk}, {kept} (try a lower --lr)")
-            done += config.iterations_per_chunk
-            chunks_run += 1
-            counters = progress_of(state)
-            finished = min(counters["train_iterations"]) >= config.num_iterations
-            now_trained = sum(counters["train_steps"])
-            bar.update(task, completed=now_trained,
-                       rate=f"{(now_trained - trained) / elapsed:,.0f} steps/s (x{lanes} lanes), "
-                            f"{sum(counters['score_steps']):,} scoring")
-            trained = now_trained
-            timing.add("host", time.perf_counter() - host_started)
-            # The hook's lines come before the checkpoint: a kill in between drops them on resume
-            # (they are past the previous checkpoint) and the resumed run writes them again.
-            if on_chunk is not None:
-                with timing.phase("evaluation" if evaluated else "first_evaluation"):
-                    on_chunk(state, done, finished)
-                evaluated = True
-            last_of_call = finished or (stop_after_chunks is not None and chunks_run >= stop_after_chunks)
-            if last_of_call or time.perf_counter() - last_checkpoint >= checkpoint_every_s:
-                with timing.phase("checkpoints"):
-                    checkpoint.save_checkpoint(run_dir, done, state, config,
-                                               {**run_info, "train_steps": counters["train_steps"],
-                                                "score_steps": counters["score_steps"], "finished": finished})
-                last_checkpoint = time.perf_counter()
-            timing.save()
-    return state, finished
+    def __init__(self, run: LoopRun):
+        self.run, self.program = run, run.program
+        self.config = run.program.config
+        self.run_dir = Path(run.run_dir)
+        self.timing = RunTiming(self.run_dir, resume=run.resume)
+        self.run_info = {**(run.run_info or {}), "lanes": run.program.lanes}
+        self.state: TrainState | None = None
+        self.done = 0
+        self.finished = False
+        self.problem: str | None = None
+        self.evaluated = not run.resume  # a fresh run's first hook call (iteration 0) compiled the evaluator
+        self.log = None
+
+    def check_folder(self) -> None:
+        """The folder errors of a fresh start or a resume, before any work."""
+        existing = checkpoint.latest_iteration(self.run_dir)
+        if self.run.resume and existing is None:
+            raise UserError(f"nothing to resume in {self.run_dir}: it holds no checkpoint")
+        if not self.run.resume and existing is not None:
+            raise UserError(f"{self.run_dir} already holds a run (checkpoint {existing}); use --resume or another "
+                            "folder")
+
+    def start(self, note) -> None:
+        """Fresh lanes (and the first evaluation) or the state of the newest intact checkpoint."""
+        config, program, run_dir = self.config, self.program, self.run_dir
+        setup_started = time.perf_counter()
+        initial = program.initial_state()
+        if self.run.resume:
+            def same_run(stored: PPOConfig, stored_info: dict) -> None:
+                if stored != config:
+                    changed = sorted(k for k, v in config.to_dict().items() if stored.to_dict().get(k) != v)
+                    raise UserError(f"cannot resume {run_dir}: its PPO config differs in {', '.join(changed)}")
+                if stored_info.get("lanes") != program.lanes:
+                    raise UserError(f"cannot resume {run_dir}: it was run with lanes {stored_info.get('lanes')}")
+
+            self.state, self.done, _, _ = checkpoint.resume_from(run_dir, checkpoint.abstract_of(initial),
+                                                                 check=same_run, note=note)
+            if self.run.on_resume is not None:
+                self.run.on_resume(self.done)
+            for name in (METRICS_FILE, *self.run.extra_logs):
+                truncate_jsonl(run_dir / name, self.done)
+            self.timing.add("setup", time.perf_counter() - setup_started)
+        else:
+            run_dir.mkdir(parents=True, exist_ok=True)
+            for name in (METRICS_FILE, *self.run.extra_logs):
+                (run_dir / name).write_text("")
+            self.state, self.done = initial, 0
+            self.timing.add("setup", time.perf_counter() - setup_started)
+            if self.run.on_chunk is not None:
+                with self.timing.phase("first_evaluation"):
+                    self.run.on_chunk(self.state, 0, False)
+        self.counters = progress_of(self.state)
+        self.finished = min(self.counters["train_iterations"]) >= config.num_iterations
+        self.log = open(run_dir / METRICS_FILE, "a")
+
+    @property
+    def budget(self) -> int:
+        return self.config.num_iterations * self.config.batch_size * len(self.program.lanes)
+
+    def after_chunk(self, state: TrainState, metrics: dict, elapsed: float, compiled: bool) -> None:
+        """Metric lines, the finiteness check and the counters of one chunk; then the hook,
+        unless the chunk went non-finite (then `problem` says what, and nothing is kept)."""
+        self.timing.add("first_chunk" if compiled else "chunks", elapsed)
+        host_started = time.perf_counter()
+        lanes, done = self.program.lanes, self.done
+        self.log.writelines(json.dumps(line) + "\n" for line in metric_lines(metrics, lanes, done))
+        self.log.flush()
+        problem = non_finite_problem(state, metrics, self.counters["train_iterations"], lanes, done)
+        if problem is not None:
+            last = checkpoint.latest_iteration(self.run_dir)
+            kept = (f"the last good checkpoint is step {last} in {self.run_dir}" if last is not None
+                    else "no checkpoint was written")
+            self.problem = (f"training diverged: {problem}; stopped without saving iterations {done + 1}-"
+                            f"{done + self.config.iterations_per_chunk}, {kept} (try a lower --lr)")
+            return
+        self.state = state
+        self.done += self.config.iterations_per_chunk
+        self.counters = progress_of(state)
+        self.finished = min(self.counters["train_iterations"]) >= self.config.num_iterations
+        self.timing.add("host", time.perf_counter() - host_started)
+        # The hook's lines come before the checkpoint: a kill in between drops them on resume
+        # (they are past the previous checkpoint) and the resumed run writes them again.
+        if self.run.on_chunk is not None:
+            with self.timing.phase("evaluation" if self.evaluated else "first_evaluation"):
+                self.run.on_chunk(self.state, self.done, self.finished)
+            self.evaluated = True
+
+    def save(self) -> None:
+        with self.timing.phase("checkpoints"):
+            checkpoint.save_checkpoint(self.run_dir, self.done, self.state, self.config,
+                                       {**self.run_info, "train_steps": self.counters["train_steps"],
+                                        "score_steps": self.counters["score_steps"], "finished": self.finished})
+
+    def close(self) -> None:
+        if self.log is not None:
+            self.log.close()
+            self.log = None
+
+
+def run_grid(runs: Sequence[LoopRun], *, progress: bool = True, stop_after_chunks: int | None = None,
+             label: str = "train", note: Callable[[str], None] | None = None,
+             checkpoint_every_s: float = 0.0) -> list[tuple[TrainState, bool]]:
+    """Run (or resume) several runs, each in its own folder exactly as `run_loop` runs it alone,
+    with every chunk of all of them in ONE jitted program (`grid_chunk_function`). Returns
+    (final state, finished) per run, in order.
+
+    Each run keeps its own iteration count, resume point, metric lines, hook, finiteness check
+    and checkpoints; only the device call, the progress bar (training steps of all runs), the
+    checkpoint cadence and `stop_after_chunks` are shared. A run that has spent its budget
+    leaves the program (which is compiled again for the others), so a grid of DR (N iterations)
+    and PLR (about 2N) does not drag DR's frozen lanes along. A run whose chunk goes non-finite
+    leaves it too, keeping its last good checkpoint; the others go on, and the call then raises
+    `TrainingDiverged` naming every run that diverged. Lanes are sharded over the JAX devices
+    when every run's lane count divides evenly (`lane_devices`)."""
+    members = [_Member(run) for run in runs]
+    folders = [m.run_dir.resolve() for m in members]
+    if len(set(folders)) != len(folders):
+        raise UserError("the runs of a grid need one folder each")
+    for member in members:  # every folder error before any work
+        member.check_folder()
+    try:
+        for member in members:
+            member.start(note)
+        devices = lane_devices(*(len(m.program.lanes) for m in members))
+        active = [m for m in members if not m.finished]
+        chunks_run = 0
+        last_checkpoint = time.perf_counter()
+        compiled_for: tuple[int, ...] | None = None
+        run_chunk = None
+        with training_progress(progress, label) as bar:
+            trained = sum(sum(m.counters["train_steps"]) for m in members)
+            task = bar.add_task(label, total=sum(m.budget for m in members), completed=trained, rate="")
+            while active and (stop_after_chunks is None or chunks_run < stop_after_chunks):
+                key = tuple(members.index(m) for m in active)
+                compiled = key != compiled_for
+                if compiled:
+                    run_chunk = grid_chunk_function([m.program for m in active], devices)
+                    compiled_for = key
+                started = time.perf_counter()
+                states, metrics = run_chunk(tuple(m.state for m in active),
+                                            tuple(jnp.asarray(m.done, jnp.int32) for m in active))
+                host = jax.device_get(metrics)
+                elapsed = time.perf_counter() - started
+                chunks_run += 1
+                for member, state, member_metrics in zip(active, states, host, strict=True):
+                    member.after_chunk(state, member_metrics, elapsed, compiled)
+                    if member.problem is not None and note is not None and len(members) > 1:
+                        note(f"{member.run_dir}: {member.problem}; the other runs go on")
+                now_trained = sum(sum(m.counters["train_steps"]) for m in members)
+                lanes = sum(len(m.program.lanes) for m in active)
+                bar.update(task, completed=now_trained,
+                           rate=f"{(now_trained - trained) / elapsed:,.0f} steps/s (x{lanes} lanes), "
+                                f"{sum(sum(m.counters['score_steps']) for m in members):,} scoring")
+                trained = now_trained
+                kept = [m for m in active if m.problem is None]
+                last_of_call = stop_after_chunks is not None and chunks_run >= stop_after_chunks
+                due = last_of_call or time.perf_counter() - last_checkpoint >= checkpoint_every_s
+                for member in kept:
+                    if due or member.finished:
+                        member.save()
+                if due:
+                    last_checkpoint = time.perf_counter()
+                for member in active:
+                    member.timing.save()
+                active = [m for m in kept if not m.finished]
+    finally:
+        for member in members:
+            member.close()
+    diverged = [m for m in members if m.problem is not None]
+    if diverged:
+        raise TrainingDiverged("; ".join(m.problem if len(members) == 1 else f"{m.run_dir}: {m.problem}"
+                                         for m in diverged))
+    return [(m.state, m.finished) for m in members]

@@ -2,14 +2,17 @@
 two commands differ only in their spec and their program:
 
 * `start_or_resume`: a fresh run checks that its folder is new, writes run.json (the spec's
-  record) and its level snapshots, then runs the program through `run_loop` with the evaluation
-  hook (and the TensorBoard follower); a resumed run goes straight to `run_loop`;
+  record) and its level snapshots, then runs the program through the loop with the evaluation
+  hook (and the TensorBoard follower); a resumed run goes straight to the loop;
+  `start_or_resume_all` does the same for several runs (`RunParts`) whose chunks share one
+  jitted program (`loop.run_grid`: `vsfl train --method a,b,...`);
 * `load_spec`: the spec recorded in a run folder's run.json, for --resume;
 * `EvalHook`: the evaluation schedule and eval.jsonl lines both commands write.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -21,12 +24,13 @@ from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
 from vsfl.experiments.loop import (
     RUN_FILE,
+    LoopRun,
     Program,
     check_run_folder,
     console_note,
     progress_of,
     read_run_file,
-    run_loop,
+    run_grid,
 )
 from vsfl.experiments.tensorboard import following
 from vsfl.experiments.testsets import LevelSet, write_levels
@@ -76,6 +80,24 @@ class EvalHook:
             self.console.print(self.summary(iteration, success, progress))
 
 
+@dataclasses.dataclass
+class RunParts:
+    """One run as `start_or_resume` takes it (`start_or_resume_all` takes several): its folder,
+    program and evaluation hook (None: none), the record for run.json, the info every
+    checkpoint carries, whether it resumes (or `restart`s: the same run killed before its first
+    checkpoint), its level snapshots (file name -> LevelSet) and the notes printed first."""
+
+    run_dir: Path
+    program: Program
+    hook: EvalHook | None
+    record: dict
+    run_info: dict
+    resume: bool = False
+    level_files: Mapping[str, LevelSet] | None = None
+    notes: Sequence[str] = ()
+    restart: bool = False
+
+
 def start_or_resume(run_dir: str | Path, program: Program, hook: EvalHook | None, *, record: dict, run_info: dict,
                     resume: bool = False, level_files: Mapping[str, LevelSet] | None = None, label: str = "train",
                     notes: Sequence[str] = (), progress: bool = True, stop_after_chunks: int | None = None,
@@ -90,29 +112,49 @@ def start_or_resume(run_dir: str | Path, program: Program, hook: EvalHook | None
     of `level_files` (file name -> set) into the folder. `run_info` goes into every checkpoint;
     `notes` are printed as "note: ..." lines on `console` first. `checkpoint_every_s`: the
     loop's checkpoint cadence (the preset's, `Preset.checkpoint_every_s`)."""
-    run_dir = Path(run_dir)
-    check_run_folder(run_dir)
+    parts = RunParts(run_dir=Path(run_dir), program=program, hook=hook, record=record, run_info=run_info,
+                     resume=resume, level_files=level_files, notes=notes, restart=restart)
+    return start_or_resume_all([parts], label=label, progress=progress, stop_after_chunks=stop_after_chunks,
+                               console=console, tensorboard=tensorboard, checkpoint_every_s=checkpoint_every_s)[0]
+
+
+def start_or_resume_all(runs: Sequence[RunParts], *, label: str = "train", progress: bool = True,
+                        stop_after_chunks: int | None = None, console=None, tensorboard: bool = False,
+                        checkpoint_every_s: float = 0.0) -> list[tuple[TrainState, bool]]:
+    """`start_or_resume` of several runs at once, their chunks in one jitted program
+    (`loop.run_grid`); every folder is checked before any is written. Returns (final state,
+    finished) per run, in order."""
+    for run in runs:
+        check_run_folder(run.run_dir)
+        if not run.resume:
+            if checkpoint.latest_iteration(run.run_dir) is not None:
+                raise UserError(f"{run.run_dir} already holds a run; use --resume or another folder")
+            if run.run_dir.exists() and any(run.run_dir.iterdir()) and not run.restart:
+                raise UserError(f"{run.run_dir} is not empty; choose another folder (or --resume a run there)")
     if console is not None:
-        for note in notes:
-            console.print(f"note: {note}")
-    on_chunk, tb_log = following(hook, run_dir, tensorboard)  # fails fast without tensorboardX
-    if not resume:
-        if checkpoint.latest_iteration(run_dir) is not None:
-            raise UserError(f"{run_dir} already holds a run; use --resume or another folder")
-        if run_dir.exists() and any(run_dir.iterdir()) and not restart:
-            raise UserError(f"{run_dir} is not empty; choose another folder (or --resume a run there)")
-        run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / RUN_FILE).write_text(json.dumps(record, indent=1) + "\n")
-        for name, levels in (level_files or {}).items():
-            write_levels(run_dir / name, levels)
+        for run in runs:
+            for note in run.notes:
+                console.print(f"note: {note}" if len(runs) == 1 else f"note: {run.run_dir.name}: {note}")
+    loop_runs, logs = [], []
     try:
-        return run_loop(program, run_dir, resume=resume, run_info=run_info, on_chunk=on_chunk, progress=progress,
-                        checkpoint_every_s=checkpoint_every_s, stop_after_chunks=stop_after_chunks, label=label,
-                        extra_logs=(ev.EVAL_FILE,), note=console_note(console),
-                        on_resume=None if hook is None else (lambda step: setattr(hook, "last", step)))
+        for run in runs:
+            on_chunk, tb_log = following(run.hook, run.run_dir, tensorboard)  # fails fast without tensorboardX
+            logs.append(tb_log)
+            if not run.resume:
+                run.run_dir.mkdir(parents=True, exist_ok=True)
+                (run.run_dir / RUN_FILE).write_text(json.dumps(run.record, indent=1) + "\n")
+                for name, levels in (run.level_files or {}).items():
+                    write_levels(run.run_dir / name, levels)
+            hook = run.hook
+            loop_runs.append(LoopRun(program=run.program, run_dir=run.run_dir, resume=run.resume,
+                                     run_info=run.run_info, on_chunk=on_chunk, extra_logs=(ev.EVAL_FILE,),
+                                     on_resume=None if hook is None else (lambda step, h=hook: setattr(h, "last", step))))
+        return run_grid(loop_runs, progress=progress, checkpoint_every_s=checkpoint_every_s,
+                        stop_after_chunks=stop_after_chunks, label=label, note=console_note(console))
     finally:
-        if tb_log is not None:
-            tb_log.close()
+        for tb_log in logs:
+            if tb_log is not None:
+                tb_log.close()
 
 
 def load_spec(run_dir: str | Path, kind: str, noun: str, parse: Callable[[dict], Any]):

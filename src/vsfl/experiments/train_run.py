@@ -36,7 +36,7 @@ from vsfl.experiments import evaluate as ev
 from vsfl.experiments import headroom
 from vsfl.experiments.loop import RUN_FILE, Program, check_run_folder
 from vsfl.experiments.presets import budget_config, get_preset, with_options
-from vsfl.experiments.runs import EvalHook, load_spec, start_or_resume
+from vsfl.experiments.runs import EvalHook, RunParts, load_spec, start_or_resume_all
 from vsfl.experiments.testsets import (
     LevelSet,
     default_pool_path,
@@ -147,9 +147,10 @@ class ZeroShotEvalHook(EvalHook):
     (`vsfl.experiments.headroom`)."""
 
     def __init__(self, run_dir: Path, networks, env_params, sets: list[LevelSet], lanes: list[dict], episodes: int,
-                 every: int, greedy: bool = False, console=None, seed: int = 0):
-        super().__init__(run_dir, ev.Evaluator(networks, env_params, sets, episodes=episodes, greedy=greedy), lanes,
-                         every, console, seed)
+                 every: int, greedy: bool = False, console=None, seed: int = 0, evaluator: ev.Evaluator | None = None):
+        if evaluator is None:
+            evaluator = ev.Evaluator(networks, env_params, sets, episodes=episodes, greedy=greedy)
+        super().__init__(run_dir, evaluator, lanes, every, console, seed)
         self.headroom, self.headroom_notes = headroom.summaries(sets)
 
     def summary(self, iteration: int, success: dict, progress: dict[str, list[int]]) -> str:
@@ -167,6 +168,47 @@ def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume
     folder that holds the same run's files but no checkpoint yet (killed before its first
     one). With no suite and no level set to evaluate on (`eval_suites == []`, no
     `eval_levels`) the run does no zero-shot evaluation."""
+    return train_all([RunRequest(spec, pool, Path(run_dir), resume, restart)], progress=progress,
+                     stop_after_chunks=stop_after_chunks, console=console, tensorboard=tensorboard)[0]
+
+
+@dataclasses.dataclass
+class RunRequest:
+    """One run of `train_all`: its spec, pool, folder and whether it resumes or restarts."""
+
+    spec: TrainSpec
+    pool: LevelSet | None
+    run_dir: Path
+    resume: bool = False
+    restart: bool = False
+
+
+def train_all(runs: list[RunRequest], *, progress: bool = True, stop_after_chunks: int | None = None, console=None,
+              tensorboard: bool = False) -> list[tuple[TrainState, bool]]:
+    """Several training runs (`train` of each), their chunks in one jitted program
+    (`vsfl.experiments.grid`); runs with the same PPO config and evaluation settings share
+    one zero-shot evaluator (compiled once). The checkpoint cadence is the shortest of their
+    presets'. Returns (final state, finished) per run, in order."""
+    parts, evaluators = [], {}
+    for run in runs:
+        s = run.spec
+        key = json.dumps([s.ppo.to_dict(), s.eval_suites, s.eval_levels, s.eval_episodes, s.eval_greedy])
+        part = run_parts(s, run.pool, run.run_dir, resume=run.resume, console=console, restart=run.restart,
+                         evaluator=evaluators.get(key))
+        if part.hook is not None:
+            evaluators.setdefault(key, part.hook.evaluator)
+        parts.append(part)
+    every = min(get_preset(run.spec.preset).checkpoint_every_s for run in runs)
+    return start_or_resume_all(parts, progress=progress, stop_after_chunks=stop_after_chunks, console=console,
+                               tensorboard=tensorboard, checkpoint_every_s=every)
+
+
+def run_parts(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume: bool = False, console=None,
+              restart: bool = False, evaluator: ev.Evaluator | None = None) -> RunParts:
+    """The training run `spec` in `run_dir` as `runs.start_or_resume_all` runs it: its program,
+    evaluation hook, run.json record, checkpoint info, pool snapshot and notes. `evaluator`: the
+    zero-shot evaluator to share (a grid's runs evaluate on the same sets with the same
+    networks; None: a new one)."""
     check_run_folder(Path(run_dir))  # before the test sets load
     no_evaluation = spec.eval_suites == [] and not spec.eval_levels
     sets, notes = ([], []) if no_evaluation else evaluation_sets(spec.eval_suites, spec.eval_levels)
@@ -177,15 +219,13 @@ def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume
     program = make_program(spec, pool)
     hook = None if no_evaluation else ZeroShotEvalHook(run_dir, program.networks, spec.ppo.env_params(), sets,
                                                        program.lanes, spec.eval_episodes, spec.eval_every,
-                                                       spec.eval_greedy, console)
+                                                       spec.eval_greedy, console, evaluator=evaluator)
     notes = notes + (pool.notes if pool is not None else []) + ([] if hook is None else hook.headroom_notes)
     if no_evaluation:
         notes.append("--eval-suites none and no --eval-levels: no zero-shot evaluation during this run")
-    return start_or_resume(run_dir, program, hook, record=info, run_info=_run_info(spec), resume=resume,
-                           level_files=None if pool is None else {POOL_SNAPSHOT: pool}, notes=notes,
-                           progress=progress, stop_after_chunks=stop_after_chunks, console=console,
-                           tensorboard=tensorboard, restart=restart,
-                           checkpoint_every_s=get_preset(spec.preset).checkpoint_every_s)
+    return RunParts(run_dir=Path(run_dir), program=program, hook=hook, record=info, run_info=_run_info(spec),
+                    resume=resume, level_files=None if pool is None else {POOL_SNAPSHOT: pool}, notes=notes,
+                    restart=restart)
 
 
 def _run_info(spec: TrainSpec) -> dict:
