@@ -18,7 +18,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jaxpr_primitives import ffi_targets
 
 pytestmark = [pytest.mark.gpu,
               pytest.mark.skipif(jax.default_backend() == "cpu",

@@ -24,19 +24,19 @@ def environment(**extra) -> dict:
 
 
 def test_a_cpu_backend_is_refused_without_allow_cpu(tmp_path):
-    done = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out")], capture_output=True, text=True,
+    done = subprocess.run(["bash", str(SCRIPT), str(tmp_path / "out")], check=False, capture_output=True, text=True,
                           env=environment(JAX_PLATFORMS="cpu"), timeout=300)
     assert done.returncode == 2
     assert "JAX computes on the CPU here" in done.stderr and "GPU_CHECK_ALLOW_CPU=1" in done.stderr
     assert not (tmp_path / "out" / "gpu_check.json").exists()
-    usage = subprocess.run(["bash", str(SCRIPT)], capture_output=True, text=True, env=environment(), timeout=60)
+    usage = subprocess.run(["bash", str(SCRIPT)], check=False, capture_output=True, text=True, env=environment(), timeout=60)
     assert usage.returncode == 2 and "usage:" in usage.stderr
 
 
 @pytest.mark.slow
 def test_the_check_runs_on_the_cpu_at_the_tiny_preset_and_writes_its_record(tmp_path):
     out = tmp_path / "check"
-    done = subprocess.run(["bash", str(SCRIPT), str(out)], capture_output=True, text=True, timeout=1500,
+    done = subprocess.run(["bash", str(SCRIPT), str(out)], check=False, capture_output=True, text=True, timeout=1500,
                           env=environment(GPU_CHECK_PRESET="tiny", GPU_CHECK_ALLOW_CPU="1", GPU_CHECK_LANES="1,2",
                                           GPU_CHECK_BUDGET_S="1200", JAX_PLATFORMS="cpu",
                                           XLA_FLAGS="--xla_backend_optimization_level=0 "

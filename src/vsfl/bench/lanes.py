@@ -80,19 +80,19 @@ def measure_lanes(lane_counts: Sequence[int] = (1, 8, 24), method: str = "dr", p
 def format_report(result: dict) -> list[str]:
     """Markdown lines of a `measure_lanes` result."""
     c = result["config"] or {}
-    lines = [f"Device: {result['device']}, jax {result['jax']}; {result['method']} at the {result['preset']} preset "
-             f"({c.get('num_envs')} envs x {c.get('num_steps')} steps, {c.get('update_epochs')} epochs, "
-             f"{c.get('iterations_per_chunk')} iterations per chunk).", "",
+    lines = [(f"Device: {result['device']}, jax {result['jax']}; {result['method']} at the {result['preset']} preset "
+              f"({c.get('num_envs')} envs x {c.get('num_steps')} steps, {c.get('update_epochs')} epochs, "
+              f"{c.get('iterations_per_chunk')} iterations per chunk)."), "",
              "| lanes | devices | first chunk (compiles), s | chunk, s | agent-steps/s | per lane |",
              "|---:|---:|---:|---:|---:|---:|"]
     for r in result["results"]:
         lines.append(f"| {r['lanes']} | {r['devices']} | {r['first_chunk_s']:.1f} | {r['chunk_s']:.2f} | "
                      f"{r['agent_steps_per_s']:,.0f} | {r['agent_steps_per_s_per_lane']:,.0f} |")
     grid, goal = result["thesis_grid"], result["goal"]
-    lines += ["", f"The thesis' grid ({grid['agent_steps'] / 1e6:,.0f} M agent-steps) at the {grid['lanes']}-lane rate: "
-                  f"at least {grid['minutes_at_least']:,.0f} minutes (scoring steps and evaluation not counted).",
-              f"Goal: {goal['agent_steps_per_s']:,} agent-steps/s with {goal['lanes']} lanes: "
-              f"{'met' if goal['met'] else 'not met'}."]
+    lines += ["", (f"The thesis' grid ({grid['agent_steps'] / 1e6:,.0f} M agent-steps) at the {grid['lanes']}-lane "
+                   f"rate: at least {grid['minutes_at_least']:,.0f} minutes (scoring steps and evaluation not counted)."),
+              (f"Goal: {goal['agent_steps_per_s']:,} agent-steps/s with {goal['lanes']} lanes: "
+               f"{'met' if goal['met'] else 'not met'}.")]
     return lines
 
 

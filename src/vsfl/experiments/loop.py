@@ -23,6 +23,7 @@ it and continues with the same jitted chunks and keys, so it ends exactly as an 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -350,7 +351,6 @@ class _Member:
                     self.run.on_chunk(self.state, 0, False)
         self.counters = progress_of(self.state)
         self.finished = min(self.counters["train_iterations"]) >= config.num_iterations
-        self.log = open(run_dir / METRICS_FILE, "a")
 
     @property
     def budget(self) -> int:
@@ -390,11 +390,6 @@ class _Member:
                                        {**self.run_info, "train_steps": self.counters["train_steps"],
                                         "score_steps": self.counters["score_steps"], "finished": self.finished})
 
-    def close(self) -> None:
-        if self.log is not None:
-            self.log.close()
-            self.log = None
-
 
 def run_grid(runs: Sequence[LoopRun], *, progress: bool = True, stop_after_chunks: int | None = None,
              label: str = "train", note: Callable[[str], None] | None = None,
@@ -417,9 +412,10 @@ def run_grid(runs: Sequence[LoopRun], *, progress: bool = True, stop_after_chunk
         raise UserError("the runs of a grid need one folder each")
     for member in members:  # every folder error before any work
         member.check_folder()
-    try:
+    with contextlib.ExitStack() as files:
         for member in members:
             member.start(note)
+            member.log = files.enter_context(open(member.run_dir / METRICS_FILE, "a"))
         devices = lane_devices(*(len(m.program.lanes) for m in members))
         active = [m for m in members if not m.finished]
         chunks_run = 0
@@ -462,9 +458,6 @@ def run_grid(runs: Sequence[LoopRun], *, progress: bool = True, stop_after_chunk
                 for member in active:
                     member.timing.save()
                 active = [m for m in kept if not m.finished]
-    finally:
-        for member in members:
-            member.close()
     diverged = [m for m in members if m.problem is not None]
     if diverged:
         raise TrainingDiverged("; ".join(m.problem if len(members) == 1 else f"{m.run_dir}: {m.problem}"
