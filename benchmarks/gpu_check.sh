@@ -24,7 +24,8 @@
 #   GPU_CHECK_BUDGET_S   the whole check's seconds (default 480)
 #   GPU_CHECK_PRESET     paper (default: Table C.1 sizes) or tiny (a dry run; with ALLOW_CPU)
 #   GPU_CHECK_ALLOW_CPU  1: run even when JAX's backend is the CPU (else refused: no GPU figure)
-#   GPU_CHECK_LANES      lane counts of section 2 (default 1,8,24)
+#   GPU_CHECK_LANES      lane counts of section 2, measured in this order (default 24,8,1: the goal's
+#                        figure first, so that a section cut at its limit loses the small ones)
 #   GPU_CHECK_WHEELS     wheel folder for missing packages (default benchmarks/wheels if present)
 #   PYTHON               the interpreter (default python3)
 set -uo pipefail
@@ -40,7 +41,7 @@ OUT="$(cd "$OUT" && pwd)"
 PY="${PYTHON:-python3}"
 BUDGET="${GPU_CHECK_BUDGET_S:-480}"
 PRESET="${GPU_CHECK_PRESET:-paper}"
-LANES="${GPU_CHECK_LANES:-1,8,24}"
+LANES="${GPU_CHECK_LANES:-24,8,1}"
 WHEELS="${GPU_CHECK_WHEELS:-$ROOT/benchmarks/wheels}"
 START=$(date +%s)
 export PYTHONPATH="$ROOT/src${PYTHONPATH:+:$PYTHONPATH}"

@@ -34,8 +34,11 @@ def device_description() -> str:
 
 
 def measure_lanes(lane_counts: Sequence[int] = (1, 8, 24), method: str = "dr", preset: str = "paper",
-                  chunks: int = 1, log: Callable[[str], None] = print) -> dict:
-    """Agent-steps/s of `method` at `preset` for each lane count (see the module docstring)."""
+                  chunks: int = 1, log: Callable[[str], None] = print,
+                  on_result: Callable[[dict], None] | None = None) -> dict:
+    """Agent-steps/s of `method` at `preset` for each lane count, measured in the order given
+    (see the module docstring); `on_result(partial result)` after each one (a caller that may be
+    cut short keeps what was measured)."""
     from vsfl.experiments import train_run
     from vsfl.experiments.loop import chunk_function, lane_devices, progress_of
 
@@ -68,6 +71,13 @@ def measure_lanes(lane_counts: Sequence[int] = (1, 8, 24), method: str = "dr", p
                         "steps_per_chunk": int(steps[0]), "agent_steps_per_s": rate,
                         "agent_steps_per_s_per_lane": rate / lanes})
         log(f"{lanes} lane(s): {rate:,.0f} agent-steps/s")
+        if on_result is not None:
+            on_result(_result(results, method, preset, config))
+    return _result(results, method, preset, config)
+
+
+def _result(results: list[dict], method: str, preset: str, config) -> dict:
+    results = sorted(results, key=lambda r: r["lanes"])
     best = results[-1]
     return {"device": device_description(), "jax": jax.__version__, "method": method, "preset": preset,
             "config": None if config is None else config.to_dict(), "results": results,

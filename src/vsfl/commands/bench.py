@@ -196,12 +196,13 @@ def bench_run(
 
 
 def bench_lanes(
-    lanes: str = typer.Option("1,8,24", help="Comma-separated lane counts (seeds vmapped in one program)."),
+    lanes: str = typer.Option("1,8,24", help="Comma-separated lane counts (seeds vmapped in one program), "
+                                             "measured in this order."),
     method: str = typer.Option("dr", help="Curriculum method of the lanes."),
     preset: str = typer.Option("paper", help="Sizes of a lane: paper (Table C.1), cpu or tiny."),
     chunks: int = typer.Option(1, min=1, help="Timed chunks per lane count (after the first, which compiles)."),
-    json_out: Path = typer.Option(None, "--json", help="Also write the figures to this JSON file."),
-    plot: Path = typer.Option(None, help="Also draw agent-steps/s against lanes into this PNG."),
+    json_out: Path = typer.Option(None, "--json", help="Also write the figures to this JSON file (after each lane count)."),
+    plot: Path = typer.Option(None, help="Also draw agent-steps/s against lanes into this PNG (after each lane count)."),
 ) -> None:
     """Training agent-steps/s of L lanes of one method in the chunk program `vsfl train` runs, for
     each L, and the thesis' grid (720 M agent-steps) projected from the largest."""
@@ -222,15 +223,18 @@ def bench_lanes(
     if method not in METHODS:
         raise UserError(f"unknown method {method!r}; known: {', '.join(METHODS)}")
     get_preset(preset)
+    def write(result: dict) -> None:  # after every lane count: a run cut short keeps its figures
+        if json_out:
+            json_out.write_text(json.dumps(result, indent=2) + "\n")
+        if plot:
+            plot_lanes(result, plot)
+
     console = Console()
     with console.status("measuring...") as status:
-        result = measure_lanes(counts, method=method, preset=preset, chunks=chunks, log=lambda m: status.update(m))
+        result = measure_lanes(counts, method=method, preset=preset, chunks=chunks, log=lambda m: status.update(m),
+                               on_result=write)
     for line in format_report(result):
         console.print(line, markup=False, highlight=False, soft_wrap=True)
-    if json_out:
-        json_out.write_text(json.dumps(result, indent=2) + "\n")
-    if plot:
-        plot_lanes(result, plot)
 
 
 def register_bench(bench_app: typer.Typer) -> None:
