@@ -7,6 +7,7 @@
     vsfl finetune --from RUN_DIR|CKPT|scratch --levels SUITE[,SUITE]|PATH --steps N --out DIR
                [--mode multi|single] [--critic-from RUN_DIR] [--preset cpu] [--resume]
     vsfl plot RUN_DIR [RUN_DIR ...] --out DIR [--label NAME ...]
+    vsfl report RUN_DIR|SWEEP_DIR ... -o report.html [--label NAME ...] [--ground DIR ...] [--title T]
     vsfl tensorboard RUN_DIR [RUN_DIR ...]   (also: --tensorboard on train and finetune)
 
 Bad arguments (unknown method or preset, a missing pool or checkpoint, --resume on a folder
@@ -142,7 +143,8 @@ def train(
 
 def evaluate(
     path: Annotated[Path, typer.Argument(metavar="RUN_DIR|CKPT", help="A run folder (its latest checkpoint) or one checkpoint folder.")],
-    suite: Annotated[list[str] | None, typer.Option("--suite", help="Test suite (repeatable) [default: all present, unless --levels].")] = None,
+    suite: Annotated[list[str] | None, typer.Option("--suite", help="Test suite (repeatable) [default: all present but "
+                                                                    "the on-request iphyre, unless --levels].")] = None,
     levels: Annotated[list[str] | None, typer.Option(help="Test levels: a folder of level files, a pool or suite file (repeatable).")] = None,
     episodes: Annotated[int, typer.Option(help="Episodes per level (stochastic policy).", callback=POSITIVE)] = 20,
     greedy: Annotated[bool, typer.Option("--greedy", help="Argmax actions (one episode per level: the game is deterministic).")] = False,
@@ -153,8 +155,9 @@ def evaluate(
     cvar_generator: Annotated[str, typer.Option(help="--cvar: generator of the fresh levels.")] = "random",
     alpha: Annotated[list[float] | None, typer.Option(help="--cvar: worst fraction(s) of levels, in (0, 1] (repeatable) [default: 0.01 0.05 0.1 0.2 0.5 1].")] = None,
 ) -> None:
-    """Zero-shot success of a checkpoint, per level and per set, for every seed of the run; with
-    --cvar, its success on fresh generated levels and the mean over the worst alpha of them."""
+    """Zero-shot success of a checkpoint, per level and per set (and per split: --suite iphyre),
+    for every seed of the run; with --cvar, its success on fresh generated levels and the mean
+    over the worst alpha of them."""
     from vsfl.experiments import evaluate as ev
     from vsfl.experiments.testsets import evaluation_sets
     from vsfl.ppo import checkpoint
@@ -171,8 +174,22 @@ def evaluate(
     console = _console()
     for note in notes:
         console.print(f"note: {note}")
-    result = ev.evaluate_checkpoint(root / str(iteration), sets, episodes=episodes, greedy=greedy, seed=seed,
-                                    notes=notes)
+    slow = [s for s in sets if s.pymunk]
+    for s in slow:
+        notes.append(f"{s.name}: {len(s.pymunk)} of {s.size} levels played on the pymunk reference (the batched "
+                     "simulator refuses them; slow)")
+        console.print(f"note: {notes[-1]}")
+    decisions = ev.pymunk_decisions(sets)
+    if decisions:
+        from vsfl.progress import progress_bar
+
+        with progress_bar(unit="decisions", field=None, console=console) as bar:
+            task = bar.add_task("episodes on pymunk", total=decisions)
+            result = ev.evaluate_checkpoint(root / str(iteration), sets, episodes=episodes, greedy=greedy, seed=seed,
+                                            notes=notes, pymunk_progress=lambda n: bar.advance(task, n))
+    else:
+        result = ev.evaluate_checkpoint(root / str(iteration), sets, episodes=episodes, greedy=greedy, seed=seed,
+                                        notes=notes)
     target = out if out is not None else root.parent / f"eval-{iteration}"
     written = ev.write_result(target, result)
     from rich.console import Console
@@ -252,6 +269,28 @@ def plot(
     _console().print("wrote " + ", ".join(str(p) for p in written))
 
 
+def report(
+    runs: Annotated[list[Path], typer.Argument(metavar="RUN_DIR|SWEEP_DIR...", help="Run folders, and sweep folders "
+                                               "(a sweep.json listing runs, or run folders beneath).")],
+    out: Annotated[Path | None, typer.Option("--out", "-o", help="The HTML file to write.")] = None,
+    label: Annotated[list[str] | None, typer.Option(help="Legend label per run, in order (repeatable).")] = None,
+    ground: Annotated[list[Path] | None, typer.Option(help="A `vsfl ground` output folder to include (repeatable).")] = None,
+    title: Annotated[str | None, typer.Option(help="The report's title.")] = None,
+) -> None:
+    """One self-contained HTML file: every figure and table the runs support (Figures 5.3, 5.4,
+    5.6-5.8, summary and bootstrap tables with the random-policy and solvable lines), the budget,
+    the model and prompt that made each V- run's pool, stored evaluations, grounding figures."""
+    import sys
+
+    from vsfl.experiments.report import write_report
+
+    if out is None:
+        raise UserError("-o REPORT.html is required")
+    command = "vsfl " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["report"] else None
+    path = write_report(runs, out, label, ground or (), title, command)
+    _console().print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+
+
 def tensorboard_export(
     runs: Annotated[list[Path], typer.Argument(metavar="RUN_DIR...", help="Training and fine-tuning run folders.")],
 ) -> None:
@@ -269,4 +308,5 @@ def register(app: typer.Typer) -> None:
     app.command("eval")(evaluate)
     app.command("finetune")(finetune)
     app.command("plot")(plot)
+    app.command("report")(report)
     app.command("tensorboard")(tensorboard_export)

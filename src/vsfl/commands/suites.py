@@ -4,8 +4,9 @@
     vsfl suites --sheet DIR             also DIR/<suite>.png, one contact sheet per present suite
     vsfl suites --suite handmade --sheet DIR   only the named suite(s)
 
-    vsfl suites --regenerate procedural|handmade|dr-fresh|all [--out-dir DIR] [--count N]
-                                        remake the shipped suite files (handmade: ~10 min)
+    vsfl suites --regenerate procedural|handmade|dr-fresh|iphyre|all [--out-dir DIR] [--count N]
+                                        remake the shipped suite files (handmade: ~10 min;
+                                        iphyre: needs the iphyre package, the test extra)
     vsfl suites --from-pool NAME POOL.jsonl [--out-dir DIR]
                                         freeze the accepted levels of a VLM pool as suite NAME
 
@@ -26,7 +27,7 @@ from vsfl.game.level import Level
 from vsfl.generators import handmade as H
 from vsfl.generators import suites as S
 
-REGENERATE = ("procedural", "handmade", "dr-fresh", "all")
+REGENERATE = ("procedural", "handmade", "dr-fresh", "iphyre", "all")
 
 
 def suites(
@@ -35,15 +36,15 @@ def suites(
     suite: Annotated[list[str] | None, typer.Option("--suite", metavar="NAME", help="Only this suite (repeatable).")] = None,
     columns: Annotated[int, typer.Option(min=1, help="Contact sheet columns.")] = 10,
     tile: Annotated[int, typer.Option(min=32, help="Contact sheet tile size in pixels.")] = 150,
-    regenerate: Annotated[str | None, typer.Option(help="Remake suite files: procedural, handmade, dr-fresh or all.")] = None,
+    regenerate: Annotated[str | None, typer.Option(help="Remake suite files: procedural, handmade, dr-fresh, iphyre or all.")] = None,
     from_pool: Annotated[tuple[str, Path] | None, typer.Option(metavar="NAME POOL", help="Freeze the accepted levels "
                                                                 "of a VLM pool file as suite NAME.")] = None,
     out_dir: Annotated[Path | None, typer.Option(help="Write remade suites here instead of the package folder.")] = None,
     count: Annotated[int, typer.Option(min=1, help="Levels per procedural suite (--regenerate).")] = S.PROCEDURAL_COUNT,
 ) -> None:
     """List the test suites (procedural-shift, procedural-rotate, handmade, vlm-shift, vlm-rotate,
-    dr-fresh) with their level counts and headroom files, and optionally draw them; or remake
-    them (--regenerate, --from-pool)."""
+    dr-fresh, iphyre) with their level counts and headroom files, and optionally draw them; or
+    remake them (--regenerate, --from-pool)."""
     from rich.console import Console
     from rich.table import Table
 
@@ -63,11 +64,12 @@ def suites(
         infos = [info for info in infos if info.name in suite]
     console = Console()
     table = Table(title="vsfl test suites")
-    for column in ("suite", "present", "levels", "headroom", "made by"):
+    for column in ("suite", "present", "levels", "headroom", "default", "made by"):
         table.add_column(column, justify="right" if column == "levels" else "left")
     for info in infos:
         table.add_row(info.name, "yes" if info.present else "no", str(info.count) if info.present else "-",
-                      _headroom_status(info.name) if info.present else "-", info.made_by)
+                      _headroom_status(info.name) if info.present else "-",
+                      "on request" if info.on_request else "yes", info.made_by)
     console.print(table)
     if sheet is not None:
         sheet.mkdir(parents=True, exist_ok=True)
@@ -84,6 +86,8 @@ def remake(regenerate: str | None, from_pool: tuple[str, Path] | None, out_dir: 
     """Write the suite files `--regenerate` and `--from-pool` ask for. Returns their paths."""
     if regenerate is not None and regenerate not in REGENERATE:
         raise UserError(f"--regenerate: expected one of {', '.join(REGENERATE)}, got {regenerate!r}")
+    if regenerate in ("iphyre", "all"):
+        iphyre = iphyre_entries()  # before anything is written: the iphyre package may be missing
     paths = []
     if from_pool is not None:
         paths.append(suite_from_pool(from_pool[0], Path(from_pool[1]), out_dir))
@@ -93,7 +97,34 @@ def remake(regenerate: str | None, from_pool: tuple[str, Path] | None, out_dir: 
         paths.append(regenerate_handmade(out_dir))
     if regenerate in ("dr-fresh", "all"):
         paths.append(regenerate_dr_fresh(out_dir))
+    if regenerate in ("iphyre", "all"):
+        paths.append(regenerate_iphyre(out_dir, iphyre))
     return paths
+
+
+def iphyre_entries() -> list[dict]:
+    """`vsfl.generators.suites.iphyre_entries`, a `UserError` saying what to install when the
+    iphyre package is missing."""
+    try:
+        return S.iphyre_entries()
+    except ImportError as exc:
+        raise UserError(f"--regenerate iphyre: {exc} (or pip install 'vsfl[test]')") from None
+
+
+def regenerate_iphyre(directory: Path | None = None, entries: list[dict] | None = None) -> Path:
+    """Write the iphyre suite from the iphyre package: its 40 games, their splits, the package's
+    licence, and ``pymunk_fallback`` (the 28 games the batched simulator refuses are played on
+    pymunk). Returns the path."""
+    from importlib.metadata import version
+
+    import vsfl
+
+    entries = iphyre_entries() if entries is None else entries
+    splits = list(dict.fromkeys(entry["split"] for entry in entries))
+    made_by = {"command": S.REGENERATE_IPHYRE, "source": f"iphyre {version('iphyre')}: iphyre.games.PARAS in GAMES "
+               f"order; game i is in split FOLD_LIST[i // 10]", "vsfl_version": vsfl.__version__}
+    extra = {"pymunk_fallback": True, "splits": splits, "license": S.IPHYRE_LICENSE}
+    return S.write_suite("iphyre", S.IPHYRE_DESCRIPTION, made_by, entries, directory, extra=extra)
 
 
 def regenerate_procedural(directory: Path | None = None, count: int = S.PROCEDURAL_COUNT) -> list[Path]:
@@ -198,7 +229,7 @@ def _headroom_status(name: str) -> str:
     from vsfl.experiments.testsets import load_level_set
 
     try:
-        found, why = headroom.lookup(load_level_set(name))
+        found, why = headroom.lookup(load_level_set(name, allow_pymunk=True))
     except UserError:
         return "-"
     if found is not None:

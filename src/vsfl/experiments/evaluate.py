@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -72,16 +72,37 @@ class Evaluator:
 
     __call__(params, key) -> {set name: np.ndarray f32 [lanes, levels of the set]}; params have a
     leading lane axis. With `lane_levels` the result is {name: [lanes, 1]}.
+
+    The levels of a set that are played on pymunk (`LevelSet.pymunk`, a ``pymunk_fallback``
+    suite) go to a `PymunkEvaluator` (same protocol, host-side, slow; its key is
+    ``fold_in(key, PYMUNK_KEY)``), the others to the batched env; the rates are put back in
+    the set's level order. `pymunk_progress(n)` is told of the pymunk part's decisions.
     """
+
+    PYMUNK_KEY = 0x70796D
+    """Folded into the evaluation key for the episodes played on pymunk."""
 
     def __init__(self, networks: Networks, env_params, sets: Sequence[LevelSet] = (), *, episodes: int = 20,
                  greedy: bool = False, chunk_size: int = 2048, lane_levels: LevelArrays | None = None,
-                 lane_set_name: str = "level", devices: int | None = None):
+                 lane_set_name: str = "level", devices: int | None = None,
+                 pymunk_progress: Callable[[int], None] | None = None):
         if episodes < 1:
             raise UserError(f"--episodes must be at least 1, got {episodes}")
         self.greedy = greedy
         self.episodes = 1 if greedy else episodes
         self.per_lane = lane_levels is not None
+        sets = list(sets)
+        self.pymunk, self._layout = None, None
+        if not self.per_lane and any(s.pymunk for s in sets):
+            from vsfl.experiments.pymunk_eval import PymunkEvaluator
+
+            self._layout = [(s.name, s.size, s.fast, list(s.pymunk)) for s in sets]
+            self.pymunk = PymunkEvaluator(networks, env_params, [s.levels[i] for s in sets for i in s.pymunk],
+                                          episodes=episodes, greedy=greedy, progress=pymunk_progress)
+            sets = [part for part in (s.fast_part() for s in sets) if part is not None]
+            if not sets:  # every level is played on pymunk
+                self.sizes, self.num_pairs, self.devices, self.chunk, self._run = {}, 0, 1, 0, None
+                return
         if self.per_lane:
             self.sizes = {lane_set_name: 1}
             base = lane_levels
@@ -131,6 +152,21 @@ class Evaluator:
 
     def __call__(self, params, key) -> dict[str, np.ndarray]:
         params = jax.device_get(params)  # replicated by pmap; may arrive sharded by the training loop
+        result = self._batched(params, key) if self._run is not None else {}
+        if self.pymunk is None:
+            return result
+        rates = self.pymunk(params, jax.random.fold_in(key, self.PYMUNK_KEY))
+        merged, start = {}, 0
+        for name, size, fast, on_pymunk in self._layout:
+            full = np.zeros((rates.shape[0], size), np.float32)
+            if fast:
+                full[:, fast] = result[name]
+            full[:, on_pymunk] = rates[:, start:start + len(on_pymunk)]
+            start += len(on_pymunk)
+            merged[name] = full
+        return merged
+
+    def _batched(self, params, key) -> dict[str, np.ndarray]:
         out = self._run(params, key, self.levels, jnp.arange(self.devices))  # [D, lanes, chunks, chunk]
         out = np.asarray(jax.device_get(out)).swapaxes(0, 1)
         lanes = out.shape[0]
@@ -187,13 +223,38 @@ def lane_labels(run_info: dict, lanes: int) -> list[dict]:
     return [{"seed": int(s)} for s in seeds]
 
 
+def split_summaries(sets: Sequence[LevelSet], success: dict[str, np.ndarray]) -> dict[str, dict[str, dict]]:
+    """Per set with splits (`LevelSet.splits`), per split in first-seen order: its level count,
+    `summarise`'s mean / s.e. / per-lane means over its levels, and its headroom (`random_policy`
+    and `solvable`, from the set's headroom file; None without one). Sets without splits are
+    left out."""
+    from vsfl.experiments import headroom
+
+    out = {}
+    for s in sets:
+        if not s.splits:
+            continue
+        found = headroom.for_set(s)
+        parts = {}
+        for split in dict.fromkeys(s.splits):
+            index = [i for i, one in enumerate(s.splits) if one == split]
+            summary = summarise({split: success[s.name][:, index]})[split]
+            reference = None if found is None else headroom.subset(found, index, split).summary()
+            parts[split] = {"levels": len(index), **summary, "headroom": reference}
+        out[s.name] = parts
+    return out
+
+
 def evaluate_checkpoint(path: str | Path, sets: Sequence[LevelSet], episodes: int = 20, greedy: bool = False,
-                        seed: int = 0, notes: Sequence[str] = ()) -> dict[str, Any]:
+                        seed: int = 0, notes: Sequence[str] = (),
+                        pymunk_progress: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Evaluate every lane of a checkpoint (a run folder's latest, or one checkpoint folder) on
     `sets`. Returns the result object `write_result` stores (checkpoint, iteration, lanes, their
-    step counters, per set: level names, content hash, per-lane per-level success, summary, and
-    the set's headroom -- random-policy success and solvable share, None when no headroom file
-    matches the set, `vsfl.experiments.headroom`)."""
+    step counters, per set: level names, content hash, per-lane per-level success, the positions
+    of the levels played on pymunk and the splits where the set has them, summary, per split
+    summary (`split_summaries`), and the set's headroom -- random-policy success and solvable
+    share, None when no headroom file matches the set, `vsfl.experiments.headroom`).
+    `pymunk_progress(n)`: told of the decisions played on pymunk (`pymunk_decisions` in all)."""
     from vsfl.experiments import headroom
     from vsfl.ppo import checkpoint
 
@@ -201,7 +262,8 @@ def evaluate_checkpoint(path: str | Path, sets: Sequence[LevelSet], episodes: in
     root, iteration = checkpoint.locate(path)
     params = lane_params(params, run_info)
     lanes = int(jax.tree.leaves(params)[0].shape[0])
-    evaluator = Evaluator(networks, config.env_params(), sets, episodes=episodes, greedy=greedy)
+    evaluator = Evaluator(networks, config.env_params(), sets, episodes=episodes, greedy=greedy,
+                          pymunk_progress=pymunk_progress)
     success = evaluator(params, jax.random.PRNGKey(seed))
     reference, stale = headroom.summaries(sets)
     return {
@@ -216,11 +278,22 @@ def evaluate_checkpoint(path: str | Path, sets: Sequence[LevelSet], episodes: in
         "devices": evaluator.devices,
         "seed": seed,
         "notes": list(notes) + stale,
-        "sets": {s.name: {"levels": s.names, "hash": s.content_hash(), "success": success[s.name].round(4).tolist()}
+        "sets": {s.name: {"levels": s.names, "hash": s.content_hash(), "success": success[s.name].round(4).tolist(),
+                          **({"pymunk": list(s.pymunk)} if s.pymunk else {}),
+                          **({"splits": list(s.splits)} if s.splits else {})}
                  for s in sets},
         "summary": summarise(success),
+        "splits": split_summaries(sets, success),
         "headroom": reference,
     }
+
+
+def pymunk_decisions(sets: Sequence[LevelSet]) -> int:
+    """Decisions the pymunk part of an evaluation of `sets` reports (`PymunkEvaluator`): the
+    env's decisions per episode, whatever the lanes and episodes (0 without a pymunk level)."""
+    from vsfl.game.env import EnvParams
+
+    return EnvParams().max_decisions if any(s.pymunk for s in sets) else 0
 
 
 def write_result(out_dir: str | Path, result: dict[str, Any]) -> list[Path]:
@@ -240,7 +313,8 @@ def write_result(out_dir: str | Path, result: dict[str, Any]) -> list[Path]:
 
 def result_table(result: dict[str, Any]):
     """A rich Table: set, levels, success mean +- standard error over lanes, the set's random
-    policy and solvable share (headroom; n/a without a matching headroom file), per-lane means."""
+    policy and solvable share (headroom; n/a without a matching headroom file), per-lane means;
+    under a set with splits, one row per split ("set / split")."""
     from rich.table import Table
 
     lanes = len(result["lanes"])
@@ -251,10 +325,16 @@ def result_table(result: dict[str, Any]):
     for column in ("set", "levels", "success", "± s.e.", "random policy", "solvable ≥", "per lane"):
         table.add_column(column, justify="left" if column in ("set", "per lane") else "right")
     reference = result.get("headroom") or {}
-    for name, summary in result["summary"].items():
-        h = reference.get(name)
-        table.add_row(name, str(len(result["sets"][name]["levels"])), f"{100 * summary['mean']:.1f}%",
-                      f"{100 * summary['se']:.1f}", "n/a" if h is None else f"{100 * h['random_policy']:.1f}%",
+    splits = result.get("splits") or {}
+
+    def row(label: str, levels: int, summary: dict, h: dict | None) -> None:
+        table.add_row(label, str(levels), f"{100 * summary['mean']:.1f}%", f"{100 * summary['se']:.1f}",
+                      "n/a" if h is None else f"{100 * h['random_policy']:.1f}%",
                       "n/a" if h is None else f"{100 * h['solvable']:.1f}%",
                       " ".join(f"{100 * v:.0f}%" for v in summary["per_lane"]))
+
+    for name, summary in result["summary"].items():
+        row(name, len(result["sets"][name]["levels"]), summary, reference.get(name))
+        for split, part in splits.get(name, {}).items():
+            row(f"{name} / {split}", part["levels"], part, part.get("headroom"))
     return table

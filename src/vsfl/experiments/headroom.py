@@ -327,14 +327,61 @@ def level_headroom(level: Level, name: str, successes: int, rollouts: int, first
     return entry
 
 
+def shorten_plan_pymunk(level: Level, plan: list[list[float]]) -> list[list[float]]:
+    """A solving `plan` with clicks dropped, latest first, one pass: each click whose removal
+    still solves on pymunk goes (len(plan) pymunk replays; the result still solves)."""
+    plan = list(plan)
+    for i in reversed(range(len(plan))):
+        shorter = plan[:i] + plan[i + 1:]
+        if simulate_plan_pymunk(level, shorter).solved:
+            plan = shorter
+    return plan
+
+
+PYMUNK_NO_SEARCH = ("not run: the plan search simulates plans on the batched JAX simulator, which cannot run "
+                    "this level; solvable is 'yes' only when a random rollout solved it on pymunk")
+"""The "search" field of a level played on pymunk (`pymunk_level_headroom`)."""
+
+
+def pymunk_level_headroom(level: Level, name: str, successes: int, rollouts: int, first_success: int,
+                          level_index: int, seed: int) -> dict[str, Any]:
+    """The entry of a level the batched simulator refuses, which the evaluation plays on pymunk
+    (`LevelSet.pymunk`; its random rollouts were played there, `sample_complexity`). The plan
+    search needs the JAX simulator, so it is not run (`PYMUNK_NO_SEARCH`): the level is "yes"
+    when a random rollout solved it (evidence "random policy"; that rollout's clicks, shortened
+    on pymunk by `shorten_plan_pymunk`, are the plan when pymunk replays them to a solve), else
+    "unknown", never "no"; searched_clicks is None."""
+    from vsfl.game.env import EnvParams
+    from vsfl.game.level import LevelFormatError
+
+    start = time.perf_counter()
+    plan, pymunk = None, None
+    if successes > 0 and first_success >= 0:
+        replay = random_rollout_plan(level, level_index, first_success, seed, EnvParams().max_decisions)
+        try:
+            if simulate_plan_pymunk(level, replay).solved:
+                plan, pymunk = shorten_plan_pymunk(level, replay), True
+        except (LevelFormatError, ValueError):
+            pass  # a replay the plan format cannot express: the random successes still prove it
+    return {"name": name, "hash": level.stable_hash(), "random_success": successes / rollouts,
+            "random_successes": int(successes), "random_rollouts": int(rollouts), "backend": "pymunk",
+            "solvable": YES if successes > 0 else UNKNOWN, "search_exhaustive": False,
+            "evidence": [RANDOM_POLICY] if successes > 0 else [], "plan": plan, "plan_pymunk": pymunk,
+            "searched_clicks": None, "search_cut": False, "candidates_tried": 0, "search": PYMUNK_NO_SEARCH,
+            "seconds": round(time.perf_counter() - start, 2)}
+
+
 def summary_of(entries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Aggregates over level entries: mean random success, shares solvable yes / unknown, how
-    the yes levels are backed, how far the search got on the unknown ones."""
+    the yes levels are backed, how far the search got on the unknown ones (levels played on
+    pymunk, which are not searched, are left out of that and counted in "levels_on_pymunk",
+    present only when there are any)."""
     n = len(entries)
     yes = [e for e in entries if e["solvable"] == YES]
     no = [e for e in entries if e["solvable"] == NO]
     unknown = [e for e in entries if e["solvable"] == UNKNOWN]
     rates = np.array([e["random_success"] for e in entries], float)
+    on_pymunk = sum(e.get("backend") == "pymunk" for e in entries)
     return {
         "levels": n,
         "random_mean_success": float(rates.mean()) if n else None,
@@ -346,13 +393,15 @@ def summary_of(entries: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         "yes_by_search_jax_only": sum(SEARCH_JAX_ONLY in e["evidence"] for e in yes),
         "yes_by_random_policy_only": sum(e["evidence"] == [RANDOM_POLICY] for e in yes),
         "yes_with_pymunk_plan": sum(bool(e["plan_pymunk"]) for e in yes),
-        "unknown_searched_clicks": sorted({e["searched_clicks"] for e in unknown}),
+        "unknown_searched_clicks": sorted({e["searched_clicks"] for e in unknown if e["searched_clicks"] is not None}),
         "unknown_search_cut": sum(bool(e["search_cut"]) for e in unknown),
+        **({"levels_on_pymunk": on_pymunk} if on_pymunk else {}),
     }
 
 
-def _settings(rollouts: int, seed: int, max_clicks: int, time_budget_s: float | None) -> dict[str, Any]:
-    return {
+def _settings(rollouts: int, seed: int, max_clicks: int, time_budget_s: float | None,
+              on_pymunk: bool = False) -> dict[str, Any]:
+    settings = {
         "random_policy": {"rollouts": rollouts, "seed": seed,
                           "policy": "uniform random over the 7 actions at every 0.4 s decision (env defaults), 15 s; "
                                     "vsfl.grounding.sample_complexity.random_policy_success, action keys by level "
@@ -361,6 +410,11 @@ def _settings(rollouts: int, seed: int, max_clicks: int, time_budget_s: float | 
                    "plans": "0..max_clicks clicks, distinct eliminable blocks, strictly increasing grid times; "
                             "stops at the first plan that solves on the JAX plan simulator and on pymunk"},
     }
+    if on_pymunk:
+        settings["pymunk"] = {"levels": "the levels the batched simulator refuses (entries with backend 'pymunk'): "
+                                        "random rollouts played on the pymunk reference (PymunkEnv, the same action "
+                                        "keys); no plan search (see each entry's 'search')"}
+    return settings
 
 
 def _dump(data: Mapping[str, Any]) -> str:
@@ -392,7 +446,8 @@ def compute(level_set: LevelSet, *, rollouts: int = DEFAULT_ROLLOUTS, seed: int 
 
     path = headroom_path(level_set.name, directory)
     content_hash = level_set.content_hash()
-    settings = _settings(rollouts, seed, max_clicks, time_budget_s)
+    on_pymunk = set(level_set.pymunk)
+    settings = _settings(rollouts, seed, max_clicks, time_budget_s, bool(on_pymunk))
     old = read(path) if path.is_file() else None
     resumable = (old is not None and old.get("suite_hash") == content_hash
                  and {k: old.get(k) for k in settings} == json.loads(json.dumps(settings)))
@@ -407,7 +462,7 @@ def compute(level_set: LevelSet, *, rollouts: int = DEFAULT_ROLLOUTS, seed: int 
         random_part = {"successes": [done[n]["random_successes"] for n in level_set.names],
                        "first_success": [-1] * level_set.size}
     if random_part is None:
-        sc = random_policy_success(level_set.levels, rollouts=rollouts, seed=seed,
+        sc = random_policy_success(level_set.levels, rollouts=rollouts, seed=seed, pymunk_fallback=bool(on_pymunk),
                                    progress=progress(f"{level_set.name}: random-policy rollouts",
                                                      level_set.size * rollouts, "episodes"))
         random_part = {"successes": [int(v) for v in sc.successes], "first_success": [int(v) for v in sc.first_success],
@@ -429,8 +484,12 @@ def compute(level_set: LevelSet, *, rollouts: int = DEFAULT_ROLLOUTS, seed: int 
     for i, (name, level) in enumerate(zip(level_set.names, level_set.levels)):
         entry = done.get(name)
         if entry is None or entry.get("hash") != level.stable_hash():
-            entry = level_headroom(level, name, random_part["successes"][i], rollouts,
-                                   random_part["first_success"][i], i, seed, max_clicks, time_budget_s)
+            if i in on_pymunk:
+                entry = pymunk_level_headroom(level, name, random_part["successes"][i], rollouts,
+                                              random_part["first_success"][i], i, seed)
+            else:
+                entry = level_headroom(level, name, random_part["successes"][i], rollouts,
+                                       random_part["first_success"][i], i, seed, max_clicks, time_budget_s)
         data["levels"].append(entry)
         data["summary"] = summary_of(data["levels"])
         _write(path, data)

@@ -17,9 +17,18 @@ Known suites: procedural-shift and procedural-rotate (Appendix B, remade by
 with a solving plan each, ``--regenerate handmade``), and vlm-shift / vlm-rotate (made by the
 VLM pipeline, `vsfl.generators.vlm`, with `write_suite`), and dr-fresh (200 fresh draws of the
 ``random`` generator that DR trains on, seed `DR_FRESH_SEED`: the in-distribution set,
-``--regenerate dr-fresh``). Any other ``*.json`` in the folder in this format is listed and
+``--regenerate dr-fresh``), and iphyre (I-PHYRE's own 40 games in its four splits of ten, copied
+from the `iphyre` package, MIT-licensed, ``--regenerate iphyre``). Any other ``*.json`` in the folder in this format is listed and
 loadable too, except the ``<suite>.headroom.json`` files beside the suites
 (`vsfl.experiments.headroom`).
+
+A suite file with ``"pymunk_fallback": true`` (iphyre) keeps the levels the batched simulator
+refuses (several balls, dynamic blocks, joints, springs): evaluation plays them on the pymunk
+reference (`vsfl.experiments.testsets`, `vsfl.experiments.pymunk_eval`). That is slow, so such a
+suite is *on request*: it is left out of "every present suite" (the default of `vsfl train`,
+`vsfl eval`, `vsfl headroom`) and evaluated only when named. Level entries may carry a
+``"split"`` (iphyre: basic, noisy, compositional, multi_ball); `vsfl eval` then reports each
+split too.
 """
 
 from __future__ import annotations
@@ -40,6 +49,7 @@ SUITE_FORMAT = "vsfl-suite/1"
 REGENERATE_PROCEDURAL = "vsfl suites --regenerate procedural"
 REGENERATE_HANDMADE = "vsfl suites --regenerate handmade"
 REGENERATE_DR_FRESH = "vsfl suites --regenerate dr-fresh"
+REGENERATE_IPHYRE = "vsfl suites --regenerate iphyre"
 
 KNOWN_SUITES: dict[str, str] = {
     "procedural-shift": REGENERATE_PROCEDURAL,
@@ -48,6 +58,7 @@ KNOWN_SUITES: dict[str, str] = {
     "vlm-shift": "the VLM pipeline (vsfl.generators.vlm), prompted to shift blocks",
     "vlm-rotate": "the VLM pipeline (vsfl.generators.vlm), prompted to rotate blocks",
     "dr-fresh": REGENERATE_DR_FRESH,
+    "iphyre": REGENERATE_IPHYRE,
 }
 """Suite name -> how its file is made (shown when the file is missing)."""
 
@@ -73,6 +84,8 @@ class SuiteInfo:
     count: int
     path: Path
     made_by: str
+    on_request: bool = False
+    """A ``pymunk_fallback`` suite: left out of "every present suite", evaluated only when named."""
 
 
 def suites_dir() -> Path:
@@ -90,6 +103,7 @@ def _suite_file_names() -> list[str]:
 
 
 def _read(path: Path, name: str) -> dict[str, Any]:
+    """The suite object of the file; `UserError` when it does not read or is not a suite."""
     from vsfl.game import jsonfile
 
     source = f"suite {name} ({path})"
@@ -154,9 +168,25 @@ def list_suites() -> list[SuiteInfo]:
     for name in names:
         path = suite_path(name)
         present = path.is_file()
-        count = len(read_suite(name)["levels"]) if present else 0
-        infos.append(SuiteInfo(name, present, count, path, KNOWN_SUITES.get(name, "(unknown)")))
+        data = read_suite(name) if present else {"levels": []}
+        infos.append(SuiteInfo(name, present, len(data["levels"]), path, KNOWN_SUITES.get(name, "(unknown)"),
+                               on_request=bool(data.get("pymunk_fallback"))))
     return infos
+
+
+def pymunk_fallback(data: Mapping[str, Any]) -> bool:
+    """Whether a suite object (`read_suite`) plays the levels the batched simulator refuses on
+    pymunk (see the module docstring)."""
+    return bool(data.get("pymunk_fallback"))
+
+
+def suite_splits(data: Mapping[str, Any]) -> list[str] | None:
+    """The split of every level of a suite object (`read_suite`), in file order, or None when
+    its entries carry no "split"."""
+    splits = [entry.get("split") if isinstance(entry, Mapping) else None for entry in data["levels"]]
+    if all(split is None for split in splits):
+        return None
+    return [str(split) if split is not None else "(none)" for split in splits]
 
 
 def round_level(level: Level, decimals: int = COORDINATE_DECIMALS) -> Level:
@@ -176,11 +206,13 @@ def write_suite(
     made_by: Mapping[str, Any],
     entries: Iterable[Mapping[str, Any]],
     directory: Path | None = None,
+    extra: Mapping[str, Any] | None = None,
 ) -> Path:
     """Write suite `name` atomically (a temporary file renamed over the old one).
 
     entries: mappings with "name" (str) and "level" (a valid `Level`) and any extra JSON fields,
-    kept as given. Levels are checked; "hash" is added. Returns the path written."""
+    kept as given. Levels are checked; "hash" is added. extra: more top-level fields (iphyre:
+    "pymunk_fallback", "splits", "license"). Returns the path written."""
     levels = []
     seen = set()
     for entry in entries:
@@ -193,7 +225,7 @@ def write_suite(
         record.update({k: v for k, v in entry.items() if k not in ("name", "level")})
         levels.append(record)
     data = {"format": SUITE_FORMAT, "suite": name, "description": description, "made_by": dict(made_by),
-            "levels": levels}
+            **dict(extra or {}), "levels": levels}
     path = suite_path(name, directory)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{name}.", suffix=".tmp")
@@ -272,3 +304,50 @@ VLM_SUITE_DESCRIPTIONS = {
     "vlm-shift": "VLM-generated Shift (§4.4): the VLM asked to make new levels by shifting the example's blocks",
     "vlm-rotate": "VLM-generated Rotate (§4.4): the VLM asked to make new levels by rotating the example's blocks",
 }
+
+
+# --------------------------------------------------------------------------- iphyre
+IPHYRE_DESCRIPTION = (
+    "I-PHYRE's own 40 games (Li et al., 2024; the iphyre package 0.2.3), in the package's order and its four "
+    "splits of ten: basic, noisy, compositional, multi_ball. 12 of them (one ball, static blocks) run on the "
+    "batched simulator; the other 28 (dynamic blocks, joints, springs, several balls) are played on the pymunk "
+    "reference with the same 122-number observation and the same actions."
+)
+IPHYRE_LICENSE = {
+    "name": "MIT",
+    "source": "the iphyre package 0.2.3 (PyPI; https://lishiqianhugh.github.io/IPHYRE/), iphyre/games.py PARAS",
+    "text": (
+        "MIT License\n\nCopyright (c) 2022 CoRe\n\nPermission is hereby granted, free of charge, to any person "
+        "obtaining a copy of this software and associated documentation files (the \"Software\"), to deal in the "
+        "Software without restriction, including without limitation the rights to use, copy, modify, merge, "
+        "publish, distribute, sublicense, and/or sell copies of the Software, and to permit persons to whom the "
+        "Software is furnished to do so, subject to the following conditions:\n\nThe above copyright notice and "
+        "this permission notice shall be included in all copies or substantial portions of the Software.\n\n"
+        "THE SOFTWARE IS PROVIDED \"AS IS\", WITHOUT WARRANTY OF ANY KIND, EXPRESS OR IMPLIED, INCLUDING BUT NOT "
+        "LIMITED TO THE WARRANTIES OF MERCHANTABILITY, FITNESS FOR A PARTICULAR PURPOSE AND NONINFRINGEMENT. IN NO "
+        "EVENT SHALL THE AUTHORS OR COPYRIGHT HOLDERS BE LIABLE FOR ANY CLAIM, DAMAGES OR OTHER LIABILITY, WHETHER "
+        "IN AN ACTION OF CONTRACT, TORT OR OTHERWISE, ARISING FROM, OUT OF OR IN CONNECTION WITH THE SOFTWARE OR "
+        "THE USE OR OTHER DEALINGS IN THE SOFTWARE."
+    ),
+}
+"""The licence of the iphyre package (its dist-info LICENSE), kept in the suite file with the games."""
+
+
+def iphyre_entries() -> list[dict[str, Any]]:
+    """The entries of the iphyre suite: every game of the `iphyre` package (`vsfl.game.builtin`,
+    needs it installed), named as there, with its split and the backend that plays it ("jax",
+    or "pymunk" with the batched simulator's reason)."""
+    from vsfl.game.builtin import iphyre_games, iphyre_splits
+    from vsfl.game.level import fast_backend_refusal
+
+    splits = iphyre_splits()
+    entries = []
+    for name, level in iphyre_games().items():
+        level = level.check(f"iphyre game {name}")
+        refusal = fast_backend_refusal(level)
+        entry: dict[str, Any] = {"name": name, "level": level, "split": splits[name],
+                                 "backend": "jax" if refusal is None else "pymunk"}
+        if refusal is not None:
+            entry["refusal"] = refusal.removesuffix(" (use --backend pymunk)")
+        entries.append(entry)
+    return entries

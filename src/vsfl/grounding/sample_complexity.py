@@ -55,8 +55,8 @@ class SampleComplexity:
     backend: per level "jax", "pymunk" or None (skipped); skipped: level index -> reason;
     outcomes: totals per `OUTCOMES` name over the JAX levels; mean_decisions: decisions played
     per JAX episode before it was decided (early stopping included); seconds: wall time;
-    first_success: (n_levels,) the first rollout index that succeeded on the JAX backend (-1:
-    none, or a level not played there), so that its actions can be replayed (`random_action`).
+    first_success: (n_levels,) the first rollout index that succeeded on the level's backend (-1:
+    none, or a skipped level), so that its actions can be replayed (`random_action`).
     """
 
     rollouts: int
@@ -170,11 +170,12 @@ def _save_checkpoint(path: Path, digest: str, outcome: np.ndarray, decisions: np
     tmp.replace(path)
 
 
-def pymunk_successes(
+def pymunk_outcomes(
     level: Level, level_index: int, rollouts: int, seed: int, progress: Callable[[int], None] | None = None
-) -> int:
-    """Successes of the random policy on the pymunk backend (any valid level), with the action
-    sequences of `random_policy` for (seed, level_index, rollout). Full episodes, no early stop."""
+) -> np.ndarray:
+    """Whether each rollout of the random policy solves `level` on the pymunk backend (any valid
+    level): bool [rollouts], with the action sequences of `random_policy` for (seed,
+    level_index, rollout). Full episodes, no early stop."""
     from vsfl.game.pymunk_env import PymunkEnv
 
     env = PymunkEnv(level)
@@ -186,17 +187,24 @@ def pymunk_successes(
             )
         )(np.arange(rollouts))
     )
-    successes = 0
+    solved = np.zeros(rollouts, bool)
     for r in range(rollouts):
         env.reset()
         for d in range(max_decisions):
             _, _, terminated, truncated, _ = env.step(int(actions[r, d]))
             if terminated or truncated:
                 break
-        successes += int(terminated)
+        solved[r] = terminated
         if progress is not None:
             progress(1)
-    return successes
+    return solved
+
+
+def pymunk_successes(
+    level: Level, level_index: int, rollouts: int, seed: int, progress: Callable[[int], None] | None = None
+) -> int:
+    """How many of `pymunk_outcomes`' rollouts solve the level."""
+    return int(pymunk_outcomes(level, level_index, rollouts, seed, progress).sum())
 
 
 def random_policy_success(
@@ -264,7 +272,9 @@ def random_policy_success(
 
     for i in sorted(skipped):
         if pymunk_fallback:
-            successes[i] = pymunk_successes(levels[i], i, rollouts, seed, progress)
+            solved = pymunk_outcomes(levels[i], i, rollouts, seed, progress)
+            successes[i] = int(solved.sum())
+            first_success[i] = int(np.argmax(solved)) if solved.any() else -1
             backend[i] = "pymunk"
         elif progress is not None:
             progress(rollouts)
