@@ -9,13 +9,14 @@ from PIL import Image
 
 from vsfl.constants import MAX_ELIMINABLE
 from vsfl.errors import UserError
-from vsfl.game.level_arrays import from_level
+from vsfl.game.level import fast_backend_refusal
+from vsfl.game.level_arrays import UnsupportedLevel, from_level
 from vsfl.generators import suites as S
 from vsfl.generators.handmade import DESIGNS, design_levels
 from vsfl.generators.plan_search import play_plan, play_plans_jax
 
 PRESENT = {"procedural-shift": 100, "procedural-rotate": 100, "handmade": 15, "vlm-shift": 46, "vlm-rotate": 47,
-           "dr-fresh": 200}
+           "dr-fresh": 200, "iphyre": 40}
 
 
 def test_list_suites_names_and_counts():
@@ -27,6 +28,8 @@ def test_list_suites_names_and_counts():
 
 @pytest.mark.parametrize("name", [info.name for info in S.list_suites() if info.present])
 def test_every_present_suite_loads_valid_fast_backend_levels(name):
+    """Every level runs on the batched simulator, except in a pymunk_fallback suite (iphyre),
+    whose entries say which ones are played on pymunk and why."""
     data = S.read_suite(name)
     pairs = S.load_suite(name)
     assert len(pairs) == len(data["levels"]) > 0
@@ -35,7 +38,12 @@ def test_every_present_suite_loads_valid_fast_backend_levels(name):
     for entry, (_, level) in zip(data["levels"], pairs):
         assert level.is_valid()
         assert entry["hash"] == level.stable_hash()
-        from_level(level)  # raises if the JAX backend cannot run it
+        if S.pymunk_fallback(data) and entry["backend"] == "pymunk":
+            assert fast_backend_refusal(level).startswith(entry["refusal"])
+            with pytest.raises(UnsupportedLevel):
+                from_level(level)
+        else:
+            from_level(level)  # raises if the JAX backend cannot run it
 
 
 @pytest.mark.parametrize("name", ["procedural-shift", "procedural-rotate"])
