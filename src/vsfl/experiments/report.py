@@ -173,7 +173,10 @@ def markdown_html(text: str) -> str:
 
 
 def _pct(value: float | None, digits: int = 1) -> str:
-    return "n/a" if value is None else f"{100 * value:.{digits}f}%"
+    if value is None:
+        return "n/a"
+    shown = round(100 * value, digits) + 0.0  # + 0.0: a share 1 - a - b a hair below 0 shows as 0, not -0
+    return f"{shown:.{digits}f}%"
 
 
 def _duration(seconds: float | None) -> str:
@@ -214,16 +217,24 @@ def run_budget(run: P.RunData) -> dict[str, Any]:
     budget = info.get("steps")
     timing = read_timing(run.path)
     evaluation = info.get("eval") or {}
+    sets = evaluation.get("sets") or {}
+    if run.kind == "finetune":
+        level_set = info.get("level_set") or {}
+        sets = {level_set["name"]: level_set["size"]} if "name" in level_set and "size" in level_set else {}
+        method = (f"{info.get('mode', '')}-task fine-tuning from {info.get('source_method') or info.get('source')}"
+                  + (f", critic from {info.get('critic_method') or info.get('critic_from')}"
+                     if info.get("critic_from") else ""))
+    else:
+        method = info.get("method")
     return {
-        "label": run.label, "kind": run.kind, "path": str(run.path),
-        "method": info.get("method") or info.get("source_method") or info.get("source"),
+        "label": run.label, "kind": run.kind, "path": str(run.path), "method": method,
         "preset": info.get("preset"), "lanes": len(last),
         "seeds": info.get("seeds") if isinstance(info.get("seeds"), list) else None,
         "budget_steps": budget, "train_steps": min(reached) if reached else None,
         "score_steps": sum(scoring) if scoring else None,
         "finished": bool(budget) and bool(reached) and min(reached) >= budget,
         "eval_episodes": evaluation.get("episodes", info.get("eval_episodes")),
-        "eval_sets": evaluation.get("sets") or {},
+        "eval_sets": sets,
         "wall_s": None if timing is None else float(timing.get("total_s", 0.0)),
         "phases": None if timing is None else timing.get("seconds"),
     }
