@@ -107,6 +107,32 @@ def test_every_method_trains_end_to_end(runs, method):
         assert len(info["pool"]["hash"]) == 16 and (run_dir / "pool.json").is_file()
     else:
         assert info["pool"] is None
+    check_buffer_record(run_dir, method, evals, info)
+
+
+def check_buffer_record(run_dir: Path, method: str, evals: list[dict], info: dict) -> None:
+    """buffer.jsonl: one line per eval line (same iteration and seed); what it names exists."""
+    if method in ("dr", "v-uniform"):  # no buffer, no record
+        assert not (run_dir / "buffer.jsonl").exists() and not (run_dir / "buffer_levels.jsonl").exists()
+        return
+    record = lines(run_dir / "buffer.jsonl")
+    assert [(r["iteration"], r["seed"]) for r in record] == [(e["iteration"], e["seed"]) for e in evals]
+    held = {entry["hash"]: entry for entry in lines(run_dir / "buffer_levels.jsonl")}
+    assert len(held) == len(lines(run_dir / "buffer_levels.jsonl"))  # each level once
+    for r in record:
+        assert r["size"] == len(r["scores"]) and r["train_steps"] >= 0
+        assert r["score"] == {"sfl": "learnability", "v-sfl": "weight"}.get(method, "positive_value_loss")
+        if method == "v-sfl":  # pool indices, 16 per refresh (tiny preset), none before the first
+            assert r["size"] == (0 if r["iteration"] == 0 else 16) and len(r["success"]) == r["size"]
+            assert all(0 <= i < info["pool"]["size"] for i in r["pool_indices"])
+            assert all(w >= 0 for w in r["scores"]) and all(0 <= p <= 1 for p in r["success"])
+        else:  # levels by hash, each in buffer_levels.jsonl, no more than the buffer holds
+            assert len(r["hashes"]) == r["size"] <= (4 if method == "sfl" else 32)
+            assert all(digest in held for digest in r["hashes"])
+            assert all(held[d]["iteration"] <= r["iteration"] for d in r["hashes"])
+            if method != "sfl":
+                assert len(r["staleness"]) == r["size"] and min(r["staleness"], default=0) >= 0
+    assert record[-1]["size"] > 0  # by the end something was held
 
 
 def test_resume_after_a_stop_equals_the_uninterrupted_run(env, runs):
@@ -122,7 +148,7 @@ def test_resume_after_a_stop_equals_the_uninterrupted_run(env, runs):
 
     for a, b in zip(jax.tree.leaves(resumed), jax.tree.leaves(full)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    for name in ("metrics.jsonl", "eval.jsonl"):
+    for name in ("metrics.jsonl", "eval.jsonl", "buffer.jsonl", "buffer_levels.jsonl"):
         assert (root / "plr-split" / name).read_text() == (root / "plr" / name).read_text()
 
 

@@ -4,7 +4,7 @@ import ast
 from pathlib import Path
 
 ORDER = ["constants", "errors", "progress", "_jax_setup", "physics", "game", "generators", "grounding", "curriculum", "ppo",
-         "experiments", "bench", "commands", "cli"]
+         "experiments", "bench", "view", "commands", "cli"]
 ROOT = Path(__file__).resolve().parents[1] / "src" / "vsfl"
 
 

@@ -5,7 +5,8 @@ two commands differ only in their spec and their program:
   record) and its level snapshots, then runs the program through `run_loop` with the evaluation
   hook (and the TensorBoard follower); a resumed run goes straight to `run_loop`;
 * `load_spec`: the spec recorded in a run folder's run.json, for --resume;
-* `EvalHook`: the evaluation schedule and eval.jsonl lines both commands write.
+* `EvalHook`: the evaluation schedule and eval.jsonl lines both commands write, and (with a
+  `buffer_log.BufferLog`) the record of what the curriculum's buffer held at each evaluation.
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ import jax
 
 from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
+from vsfl.experiments.buffer_log import FILES as buffer_files
+from vsfl.experiments.buffer_log import BufferLog
 from vsfl.experiments.loop import (
     RUN_FILE,
     Program,
@@ -40,12 +43,14 @@ class EvalHook:
     append the lines to run_dir/eval.jsonl and print `summary(...)` on `console`.
 
     A command's hook gives `summary` and, when its success rates are not the evaluator's own
-    (per set), `success`."""
+    (per set), `success`. With `buffer_log`, each evaluation also appends what the curriculum's
+    buffer holds (buffer.jsonl, buffer_levels.jsonl)."""
 
     def __init__(self, run_dir: Path, evaluator: ev.Evaluator, lanes: list[dict], every: int, console=None,
-                 seed: int = 0):
+                 seed: int = 0, buffer_log: BufferLog | None = None):
         self.path = Path(run_dir) / ev.EVAL_FILE
         self.evaluator, self.lanes, self.every, self.console, self.seed = evaluator, lanes, every, console, seed
+        self.buffer_log = buffer_log
         self.last = 0
         """The iteration of the last evaluation (a resumed run sets it to its checkpoint's)."""
 
@@ -72,6 +77,8 @@ class EvalHook:
                               self.evaluator.episodes, self.evaluator.greedy)
         with open(self.path, "a") as f:
             f.writelines(json.dumps(line) + "\n" for line in lines)
+        if self.buffer_log is not None:
+            self.buffer_log.record(state.curriculum_state, iteration, progress)
         if self.console is not None:
             self.console.print(self.summary(iteration, success, progress))
 
@@ -82,7 +89,7 @@ def start_or_resume(run_dir: str | Path, program: Program, hook: EvalHook | None
                     console=None, tensorboard: bool = False, restart: bool = False,
                     checkpoint_every_s: float = 0.0) -> tuple[TrainState, bool]:
     """Run `program` in `run_dir` afresh or (`resume`) from its latest checkpoint, with `hook`
-    as the evaluation (None: none) and `--tensorboard` event files when asked; returns
+    as the evaluation (None: none; its buffer files are truncated on resume like eval.jsonl) and `--tensorboard` event files when asked; returns
     (final state with a lane axis, finished).
 
     A fresh run refuses a folder that holds a checkpoint, or any file unless `restart` (the same
@@ -108,7 +115,8 @@ def start_or_resume(run_dir: str | Path, program: Program, hook: EvalHook | None
     try:
         return run_loop(program, run_dir, resume=resume, run_info=run_info, on_chunk=on_chunk, progress=progress,
                         checkpoint_every_s=checkpoint_every_s, stop_after_chunks=stop_after_chunks, label=label,
-                        extra_logs=(ev.EVAL_FILE,), note=console_note(console),
+                        extra_logs=(ev.EVAL_FILE, *(buffer_files if hook is not None and hook.buffer_log else ())),
+                        note=console_note(console),
                         on_resume=None if hook is None else (lambda step: setattr(hook, "last", step)))
     finally:
         if tb_log is not None:

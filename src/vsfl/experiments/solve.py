@@ -31,7 +31,6 @@ from vsfl import constants as C
 from vsfl.errors import UserError
 from vsfl.game.level import Level
 from vsfl.game.plans import PlanResult, simulate_plan_pymunk, simulate_plans_jax
-from vsfl.physics.pymunk_backend import PymunkGame
 
 DECISION_S = C.FRAME_SKIP * C.ACTION_REPEAT / C.PHYSICS_FPS
 CONFIRM = 16
@@ -195,24 +194,11 @@ def count_candidates(level: Level, max_clicks: int) -> int:
 
 def rollout_gif(level: Level, plan: list[list[float]], path: Path, fps: int = C.PHYSICS_FPS) -> Path:
     """Write a GIF of `plan` played on the pymunk reference (the picture I-PHYRE would show)."""
-    from vsfl.game.plans import parse_plan
-    from vsfl.game.render import frame_of_pymunk_game, render_rollout_gif
+    from vsfl.game.render import render_rollout_gif
+    from vsfl.game.replay import plan_replay
 
-    clicks = parse_plan(level, plan, fps)
-    game = PymunkGame(level.blocks, level.balls, level.eli, level.dynamic, level.joints, level.springs, fps)
-    frames = [frame_of_pymunk_game(game, level, caption="t = 0.00 s")]
-    by_frame: dict[int, list[int]] = {}
-    for f, b in clicks:
-        by_frame.setdefault(f, []).append(b)
-    for f in range(int(C.TIME_LIMIT_S * fps)):
-        for b in by_frame.get(f, []):
-            game.click(level.block_centre(b))
-        game.step()
-        caption = f"t = {(f + 1) / fps:.2f} s" + ("  solved" if game.solved() else "")
-        frames.append(frame_of_pymunk_game(game, level, caption=caption))
-        if game.solved():
-            break
+    replay = plan_replay(level, plan, fps)
     try:
-        return render_rollout_gif(level, frames, path, fps=15, source_fps=fps)
+        return render_rollout_gif(level, replay.frames, path, fps=15, source_fps=fps)
     except OSError as exc:
         raise UserError(f"{path}: cannot write the GIF ({exc.strerror or exc})") from None

@@ -14,6 +14,8 @@ A run folder holds
   `charts/score_steps` the steps spent only on scoring levels, apart);
 * `eval.jsonl`: zero-shot evaluations, one line per evaluation and seed (`eval/<set>/success`,
   `eval/<set>/levels`, with the seed's train and score steps);
+* `buffer.jsonl`, `buffer_levels.jsonl` (methods with a level buffer): what the curriculum's
+  buffer held at each evaluation, per seed (`vsfl.experiments.buffer_log`);
 * `checkpoints/<iteration>/` (`vsfl.ppo.checkpoint`, the two latest).
 
 `--steps N` is N training agent-steps per seed for every method (`PPOConfig.total_timesteps`,
@@ -34,6 +36,7 @@ from vsfl.curriculum.registry import METHODS, POOL_METHODS, make_curriculum
 from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
 from vsfl.experiments import headroom
+from vsfl.experiments.buffer_log import NO_BUFFER_METHODS, BufferLog
 from vsfl.experiments.loop import RUN_FILE, Program, check_run_folder
 from vsfl.experiments.presets import budget_config, get_preset, with_options
 from vsfl.experiments.runs import EvalHook, load_spec, start_or_resume
@@ -147,9 +150,9 @@ class ZeroShotEvalHook(EvalHook):
     (`vsfl.experiments.headroom`)."""
 
     def __init__(self, run_dir: Path, networks, env_params, sets: list[LevelSet], lanes: list[dict], episodes: int,
-                 every: int, greedy: bool = False, console=None, seed: int = 0):
+                 every: int, greedy: bool = False, console=None, seed: int = 0, buffer_log: BufferLog | None = None):
         super().__init__(run_dir, ev.Evaluator(networks, env_params, sets, episodes=episodes, greedy=greedy), lanes,
-                         every, console, seed)
+                         every, console, seed, buffer_log)
         self.headroom, self.headroom_notes = headroom.summaries(sets)
 
     def summary(self, iteration: int, success: dict, progress: dict[str, list[int]]) -> str:
@@ -177,7 +180,8 @@ def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume
     program = make_program(spec, pool)
     hook = None if no_evaluation else ZeroShotEvalHook(run_dir, program.networks, spec.ppo.env_params(), sets,
                                                        program.lanes, spec.eval_episodes, spec.eval_every,
-                                                       spec.eval_greedy, console)
+                                                       spec.eval_greedy, console, buffer_log=buffer_log_of(spec, run_dir,
+                                                                                                           program.lanes))
     notes = notes + (pool.notes if pool is not None else []) + ([] if hook is None else hook.headroom_notes)
     if no_evaluation:
         notes.append("--eval-suites none and no --eval-levels: no zero-shot evaluation during this run")
@@ -186,6 +190,13 @@ def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume
                            progress=progress, stop_after_chunks=stop_after_chunks, console=console,
                            tensorboard=tensorboard, restart=restart,
                            checkpoint_every_s=get_preset(spec.preset).checkpoint_every_s)
+
+
+def buffer_log_of(spec: TrainSpec, run_dir: str | Path, lanes: list[dict]) -> BufferLog | None:
+    """The record of the curriculum's buffer for `spec` (None for DR and V-Uniform, which keep none)."""
+    if spec.method in NO_BUFFER_METHODS:
+        return None
+    return BufferLog(run_dir, lanes, getattr(spec.curriculum, "score_function", "score"))
 
 
 def _run_info(spec: TrainSpec) -> dict:

@@ -192,7 +192,12 @@ def load_pool(path: str | Path) -> list[Level]:
     Raises `UserError` for a missing file, a malformed line or an accepted record whose level
     does not read or validate.
     """
-    levels: list[Level] = []
+    return [level for level, _ in load_pool_records(path)]
+
+
+def load_pool_records(path: str | Path) -> list[tuple[Level, dict[str, Any]]]:
+    """`load_pool` with each level's record (the first accepted record of each distinct level)."""
+    out: list[tuple[Level, dict[str, Any]]] = []
     seen: set[str] = set()
     for number, record in enumerate(iter_records(path), start=1):
         if record.get("status") != "accepted":
@@ -205,8 +210,8 @@ def load_pool(path: str | Path) -> list[Level]:
         if digest in seen:
             continue
         seen.add(digest)
-        levels.append(level)
-    return levels
+        out.append((level, record))
+    return out
 
 
 @dataclasses.dataclass
