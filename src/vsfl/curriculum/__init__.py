@@ -5,6 +5,8 @@
 * `dr`, `plr`, `accel`, `sfl`, `vsfl`   one strategy each (`Curriculum(name, init, step)`)
 * `fixed`    the curricula that do not adapt: a level source (plain PPO, multi-task
   fine-tuning) and a lane's own level (single-task fine-tuning)
+* `contents` what a strategy's buffer holds (levels or pool indices, and their scores), read
+  on the host for a run's record
 * `registry` `make_curriculum(method, config, level_source, pool, mutator)` for
   dr | plr | accel | sfl | v-uniform | v-plr | v-accel | v-sfl
 
