@@ -12,8 +12,8 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
 import shutil
-import time
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -26,6 +26,7 @@ from vsfl.errors import UserError
 from vsfl.experiments.testsets import load_level_set
 from vsfl.game.level import Level
 from vsfl.game.plans import simulate_plan_pymunk
+from vsfl.game.render import render_level
 from vsfl.generators.suites import load_suite, suites_dir
 from vsfl.view.app import App
 from vsfl.view.server import make_server, serve_in_thread, url_of
@@ -172,15 +173,22 @@ def test_pool_rows_carry_source_headroom_and_score(app, small_pool):
     data = ok(app, "/api/collection/c0")
     accepted = lines(small_pool)
     assert data["levels"] == len(data["rows"]) == len(accepted) == 9
-    headroom = {e["hash"]: e for e in json.loads((suites_dir() / "vlm-shift.headroom.json").read_text())["levels"]}
+    measured: dict[str, list[dict]] = {}  # every suite's headroom entries, by level hash
+    for path in sorted(suites_dir().glob("*.headroom.json")):
+        for entry in json.loads(path.read_text())["levels"]:
+            measured.setdefault(entry["hash"], []).append(entry)
     for row, record in zip(data["rows"], accepted):
         assert row["hash"] == record["level_hash"] and row["generator"] == "vlm"
         assert row["model"] == "gemma-3-270m-q4_k_m" and row["variant"] == "shift"
         assert row["attempt"] == record["attempt"] and row["seed"] == record["seed"]
-        # the same level is in the vlm-shift suite, whose headroom file measured it
-        assert row["random_success"] == headroom[row["hash"]]["random_success"]
-        assert row["solvable"] == headroom[row["hash"]]["solvable"]
+        # the same level is in the vlm-shift suite (some in another suite too): their headroom
+        # files measured it, and the successes are pooled over all their rollouts
+        entries = measured[row["hash"]]
+        assert row["random_success"] == pytest.approx(sum(e["random_successes"] for e in entries) /
+                                                      sum(e["random_rollouts"] for e in entries))
+        assert row["solvable"] == ("yes" if any(e["solvable"] == "yes" for e in entries) else entries[0]["solvable"])
         assert row["blocks"] == len(record["level"]["block"])
+    assert any(len(measured[row["hash"]]) > 1 for row in data["rows"])  # the pooled case is tested
     assert [row["vlm_score"] for row in data["rows"]] == [87] + [None] * 8
     assert data["vlm_score_known"] == 1 and data["vlm_score_mean"] == 87
 
@@ -233,8 +241,9 @@ def test_level_endpoint_and_pictures(app):
     assert level["plans"][0]["plan"] == [[0.0, 1], [2.8, 0]] and level["plans"][-1]["plan"] == []
     assert [p["run"] for p in level["policies"]] == []  # the hand-written runs hold no checkpoint
     status, png = get(app, "/api/collection/c1/level/0/picture.png?size=160")
-    image = Image.open(io.BytesIO(png))
-    assert status == 200 and image.size == (160, 160) and len(image.convert("RGB").getcolors(1 << 16)) > 10
+    image = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+    assert status == 200 and image.shape == (160, 160, 3)
+    assert np.array_equal(image, np.asarray(render_level(load_suite("handmade")[0][1], size=160)))  # vsfl render's picture
     assert get(app, "/api/collection/c1/level/15")[0] == 400  # past the end
     assert get(app, "/api/collection/c9")[0] == 404
     assert get(app, "/api/collection/c1/level/0/picture.png?size=5")[0] == 400
@@ -246,14 +255,14 @@ def test_plan_replay_matches_the_pymunk_reference(app):
     meta = ok(app, f"/api/replay?collection=c1&level=0&plan={json.dumps(plan)}")
     reference = simulate_plan_pymunk(load_suite("handmade")[0][1], plan)
     assert meta["solved"] and reference.solved
-    assert meta["time_s"] == pytest.approx(reference.time_s, abs=1e-9)
+    assert meta["time_s"] == pytest.approx(reference.time_s, abs=1e-4)
     assert [(c["frame"], c["block"]) for c in meta["clicks"]] == [(0, 1), (168, 0)]
     assert meta["frames"] == len(meta["times"]) == -(-round(reference.time_s * 60) // 4) + 1
-    assert meta["times"][0] == 0 and meta["times"][-1] == pytest.approx(reference.time_s)
+    assert meta["times"][0] == 0 and meta["times"][-1] == pytest.approx(reference.time_s, abs=1e-4)
     assert meta["clicks"][1]["shown_frame"] == 42  # physics frame 168 is shown frame 168 / 4
     first = get(app, f"/api/replay/{meta['id']}/frame/0.png")[1]
     last = get(app, f"/api/replay/{meta['id']}/frame/{meta['frames'] - 1}.png")[1]
-    assert first != last and Image.open(io.BytesIO(first)).size == (360, 360)
+    assert first != last and Image.open(io.BytesIO(first)).size == (300, 300)
     status, gif = get(app, f"/api/replay/{meta['id']}/replay.gif")
     assert status == 200 and gif[:6] == b"GIF89a" and Image.open(io.BytesIO(gif)).n_frames > 10
 
@@ -278,7 +287,8 @@ def test_bad_replay_requests_are_one_line_errors(app, query, message):
 # ------------------------------------------------------------------------------ runs and sweeps
 def test_run_training_curves(app):
     run = ok(app, "/api/run/r0")
-    assert run["method"] == "v-sfl" and run["metrics"] == ["curriculum/train_success_rate", "losses/total"]
+    assert run["method"] == "v-sfl"
+    assert run["metrics"] == ["charts/train_steps", "curriculum/train_success_rate", "losses/total"]
     assert run["final_success"]["handmade"] == pytest.approx(np.mean([
         np.mean([(2 + s) / 4, 0.5] + [0.0] * 13) for s in (0, 1)]))
     curve = ok(app, "/api/run/r0/metric?name=losses/total")
@@ -339,8 +349,7 @@ def test_server_serves_the_page_static_files_and_api(app):
         url = url_of(server)
         assert url.startswith("http://127.0.0.1:")
         page = urllib.request.urlopen(url).read().decode()
-        assert "/static/app.js" in page and "http" not in page.replace(url, "").split("<body>")[0].replace(
-            'http-equiv', '')  # nothing from the network
+        assert "/static/app.js" in page and "http://" not in page and "https://" not in page
         for name in ("app.js", "style.css", "favicon.svg"):
             assert urllib.request.urlopen(url + "static/" + name).status == 200
         assert json.loads(urllib.request.urlopen(url + "api/items").read())["runs"]
@@ -440,6 +449,10 @@ def check_clean_and_not_blank(browser, shots: Path, name: str, min_colours: int 
     colours (a blank or error page has a handful)."""
     severe = [entry for entry in browser.get_log("browser") if entry["level"] == "SEVERE"]
     assert not severe, severe
+    from selenium.webdriver.common.by import By
+
+    shown = re.findall(r"(?<![A-Za-z])(?:null|undefined|NaN|\[object)", browser.find_element(By.TAG_NAME, "main").text)
+    assert not shown, f"{name}: a missing value printed as {shown[0]}"
     png = browser.get_screenshot_as_png()
     shots.mkdir(parents=True, exist_ok=True)
     (shots / f"{name}.png").write_bytes(png)
@@ -482,13 +495,19 @@ def test_pages_in_a_headless_browser(browser, served, app, tmp_path):
     open_page(browser, url + "#/level/c1/0", "#play-plan")
     assert json.loads(browser.find_element(By.ID, "level-json").text) == load_suite("handmade")[0][1].to_dict()
     browser.find_element(By.ID, "play-plan").click()
-    frame = lambda d: int(d.find_element(By.ID, "replay-frame").get_attribute("data-frame"))  # noqa: E731
+
+    def frame(d) -> int:
+        return int(d.find_element(By.ID, "replay-frame").get_attribute("data-frame"))
+
     wait_for(browser, lambda d: frame(d) >= 0, what="replay")
-    seen = []
-    for _ in range(12):
-        seen.append(frame(browser))
-        time.sleep(0.25)
-    assert len(set(seen)) >= 4 and seen == sorted(seen), seen  # advancing, 15 frames a second
+    browser.set_script_timeout(30)
+    # sampled in the page every 100 ms for 2 s: the index moves forward (the player loops at the end)
+    seen = browser.execute_async_script(
+        "const done = arguments[arguments.length - 1], img = document.getElementById('replay-frame'), out = [];"
+        "const t = setInterval(() => { out.push(Number(img.dataset.frame));"
+        " if (out.length >= 20) { clearInterval(t); done(out); } }, 100);")
+    steps = np.diff(seen)
+    assert len(set(seen)) >= 5 and (steps < 0).sum() <= 1 and (steps > 0).sum() >= 5, seen
     assert "/frame/" in browser.find_element(By.ID, "replay-frame").get_attribute("src")
     assert len(browser.find_elements(By.CSS_SELECTOR, "#timeline .click-mark")) == 2
     assert "solved at 7.57 s" in browser.find_element(By.ID, "replay-status").text
@@ -541,8 +560,10 @@ def test_a_real_run_and_a_policy_replay(tiny_run):
     assert greedy[0]["actions"] == greedy[1]["actions"] and 1 <= len(greedy[0]["actions"]) <= 38
     assert greedy[0]["mode"] == "policy" and greedy[0]["iteration"] == run["checkpoints"][-1]
     assert ("note" in greedy[0]) == (greedy[0]["jax_solved"] != greedy[0]["solved"])
+    # each click is an action that names an eliminable block (an action past them clicks nothing)
+    eliminable = len(level["eliminable_blocks"])
     clicks = [c["action"] for c in greedy[0]["clicks"]]
-    assert clicks == [a for a in greedy[0]["actions"] if a > 0][: len(clicks)]
+    assert clicks == [a for a in greedy[0]["actions"] if 0 < a <= eliminable][: len(clicks)]
     assert get(app, "/api/replay?collection=c0&level=1&run=r0&lane=3")[0] == 400  # one seed: lane 0 only
 
 

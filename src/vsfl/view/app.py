@@ -90,10 +90,11 @@ class App:
     def _register(self, make: Callable[[str], L.Collection]) -> L.Collection:
         with self._lock:
             collection = make(self._next_id("c", self.collections))
-            for other in self.collections.values():  # the same levels under another name: one collection
-                if other.hashes == collection.hashes and other.kind in ("pool", "suite") \
-                        and collection.kind not in ("pool", "suite"):
-                    return other
+            if collection.kind not in ("pool", "suite"):  # a run's copy of a pool or suite given: that one
+                for other in self.collections.values():
+                    if other.kind in ("pool", "suite") and other.size == collection.size \
+                            and other.hashes == collection.hashes:
+                        return other
             self.collections[collection.id] = collection
             return collection
 
@@ -234,7 +235,8 @@ class App:
                 notes.append(f"test set {name}: its levels changed since the run (hash {hashes[name]}, now "
                              f"{content_hash(found.levels)}); the heat map shows level positions")
                 continue
-            existing = next((c for c in self.collections.values() if c.hashes == [lv.stable_hash() for lv in found.levels]),
+            digests = [lv.stable_hash() for lv in found.levels]
+            existing = next((c for c in self.collections.values() if c.size == len(digests) and c.hashes == digests),
                             None)
             if existing is not None:
                 out[name] = existing.id
@@ -343,16 +345,8 @@ class App:
         if not 16 <= size <= MAX_PICTURE:
             raise UserError(f"size must be 16..{MAX_PICTURE} pixels, got {size}")
         key = (index, size)
-        if key not in c.pictures:
-            from PIL import Image
-
-            from vsfl.constants import WORLD_SIZE
-
-            world = int(WORLD_SIZE)
-            image = render_level(c.levels[index], size=max(size, world))
-            if size < world:  # drawn at 600 px and reduced: smoother than drawing small
-                image = image.resize((size, size), Image.Resampling.LANCZOS)
-            c.pictures[key] = png_bytes(image)
+        if key not in c.pictures:  # drawn at its size (a 600 px picture reduced is smoother, ~6x slower)
+            c.pictures[key] = png_bytes(render_level(c.levels[index], size=size))
         return 200, "image/png", c.pictures[key], {"Cache-Control": "max-age=3600"}
 
     def replay(self, q: dict[str, str]) -> dict[str, Any]:

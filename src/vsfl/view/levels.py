@@ -5,12 +5,14 @@ Per level (`Collection.rows`): name, hash, block and eliminable-block counts, wh
 (generator, model, prompt variant, attempt and seed: a pool record's fields, or a suite's
 ``made_by``), and three measured figures, each None where nothing measured it:
 
-* ``random_success`` -- the uniform random policy's success rate: a headroom file's entry for
-  a level of the same `Level.stable_hash` (``vsfl headroom``: every suite's ``*.headroom.json``,
-  and ``NAME.headroom.json`` beside a pool file), else a ``vsfl ground`` output's
-  ``<pool>.levels.json`` given with ``--ground DIR``;
-* ``solvable`` -- "yes", "no" or "unknown" from a headroom entry (with its solving plan, when
-  known);
+* ``random_success`` -- the uniform random policy's success rate: the collection's own
+  headroom file's entry (a suite's ``<suite>.headroom.json``, ``NAME.headroom.json`` beside a
+  pool file: what ``vsfl headroom`` printed for it), else the entries of levels of the same
+  `Level.stable_hash` in the other headroom files (every suite's), their successes pooled over
+  their rollouts when several files measured the level (each draws its own episodes); else a
+  ``vsfl ground`` output's ``<pool>.levels.json`` given with ``--ground DIR``;
+* ``solvable`` -- "yes" when a headroom entry says so (with its solving plan), else "no" when
+  one says so, else "unknown"; None when no headroom file holds the level;
 * ``vlm_score`` -- the VLM evaluator's 1-100 score (``vsfl score``: ``NAME.scores.jsonl``
   beside the pool file).
 
@@ -41,14 +43,25 @@ LOG_FIELDS = ("attempt", "status", "reason", "detail", "generator", "model", "va
 class Measures:
     """Per-level figures found for levels by hash (module docstring)."""
 
-    headroom: dict[str, dict] = dataclasses.field(default_factory=dict)
-    """level hash -> headroom entry (random_success, solvable, plan, evidence, ...)."""
+    headroom: dict[str, list[dict]] = dataclasses.field(default_factory=dict)
+    """level hash -> its headroom entries (random_success(es), random_rollouts, solvable, plan, ...)."""
     ground: dict[str, float] = dataclasses.field(default_factory=dict)
     """level hash -> random-policy success rate from a `vsfl ground` output."""
     scores: dict[str, int] = dataclasses.field(default_factory=dict)
     """level hash -> VLM score."""
     sources: list[str] = dataclasses.field(default_factory=list)
     """The files read, for the page to say where the figures come from."""
+    own: dict[str, dict] = dataclasses.field(default_factory=dict)
+    """level hash -> the entry of the collection's own headroom file (taken before the others)."""
+
+    def with_own_headroom(self, path: Path) -> Measures:
+        """A copy whose own headroom file is `path` (unchanged when it is not one)."""
+        from vsfl.experiments import headroom
+
+        data = headroom.read(path) if path.is_file() else None
+        own = {} if data is None else {str(e["hash"]): dict(e) for e in data["levels"]
+                                       if isinstance(e, Mapping) and e.get("hash")}
+        return dataclasses.replace(self, own=own, sources=self.sources + ([str(path)] if own else []))
 
     def add_headroom_file(self, path: Path) -> None:
         from vsfl.experiments import headroom
@@ -58,7 +71,7 @@ class Measures:
             return
         for entry in data["levels"]:
             if isinstance(entry, Mapping) and entry.get("hash"):
-                self.headroom.setdefault(str(entry["hash"]), dict(entry))
+                self.headroom.setdefault(str(entry["hash"]), []).append(dict(entry))
         self.sources.append(str(path))
 
     def add_ground_folder(self, folder: Path) -> None:
@@ -85,14 +98,19 @@ class Measures:
         self.sources.append(str(path))
 
     def of(self, digest: str) -> dict[str, Any]:
-        entry = self.headroom.get(digest)
-        random_success = entry.get("random_success") if entry else self.ground.get(digest)
-        return {
-            "random_success": None if random_success is None else float(random_success),
-            "solvable": entry.get("solvable") if entry else None,
-            "plan": entry.get("plan") if entry else None,
-            "vlm_score": self.scores.get(digest),
-        }
+        entries = [self.own[digest]] if digest in self.own else self.headroom.get(digest) or []
+        random_success, solvable, plan = self.ground.get(digest), None, None
+        if entries:
+            counted = [e for e in entries if e.get("random_successes") is not None and e.get("random_rollouts")]
+            if counted:
+                random_success = sum(e["random_successes"] for e in counted) / sum(e["random_rollouts"] for e in counted)
+            elif entries[0].get("random_success") is not None:
+                random_success = float(entries[0]["random_success"])
+            verdicts = [e.get("solvable") for e in entries]
+            solvable = "yes" if "yes" in verdicts else "no" if "no" in verdicts else "unknown"
+            plan = next((e["plan"] for e in entries if e.get("solvable") == "yes" and e.get("plan") is not None), None)
+        return {"random_success": None if random_success is None else float(random_success), "solvable": solvable,
+                "plan": plan, "vlm_score": self.scores.get(digest)}
 
 
 def suite_measures(extra_ground: Iterable[Path] = ()) -> Measures:
@@ -201,10 +219,8 @@ def pool_collection(cid: str, path: Path, measures: Measures) -> Collection:
     if not records:
         raise UserError(f"{pool_path}: the pool holds no accepted level")
     stem = pool_path.name.removesuffix(".jsonl").removesuffix(".log")
-    own = Measures(headroom=dict(measures.headroom), ground=dict(measures.ground), scores=dict(measures.scores),
-                   sources=list(measures.sources))
-    if (pool_path.parent / f"{stem}{SUFFIX}").is_file():
-        own.add_headroom_file(pool_path.parent / f"{stem}{SUFFIX}")
+    own = measures.with_own_headroom(pool_path.parent / f"{stem}{SUFFIX}")
+    own.scores = dict(measures.scores)
     scores = default_scores_path(pool_path)
     if scores.is_file():
         own.add_scores_file(scores)
@@ -219,6 +235,7 @@ def pool_collection(cid: str, path: Path, measures: Measures) -> Collection:
 
 def suite_collection(cid: str, spec: str, measures: Measures) -> Collection:
     """A suite, by name (`vsfl.generators.list_suites`) or as a ``vsfl-suite/1`` file."""
+    from vsfl.experiments.headroom import headroom_path
     from vsfl.generators.suites import load_suite, read_suite, suite_path
 
     data = read_suite(spec)
@@ -237,8 +254,9 @@ def suite_collection(cid: str, spec: str, measures: Measures) -> Collection:
             row["suite_plan"] = entry["plan"]
         info.append(row)
     path = spec if spec.endswith(".json") else str(suite_path(spec))
+    own = headroom_path(name, Path(path).parent)
     return Collection(id=cid, kind="suite", name=name, path=path, names=[n for n, _ in named],
-                      levels=[lv for _, lv in named], info=info, meta=meta, measures=measures)
+                      levels=[lv for _, lv in named], info=info, meta=meta, measures=measures.with_own_headroom(own))
 
 
 def _named_levels(data: Any, path: Path) -> list[tuple[str, Level]]:

@@ -30,8 +30,8 @@ from vsfl.game.replay import Replay, action_replay, plan_replay
 
 SHOWN_FPS = 15
 """Frames per second of the page's animation and of the GIF (every 4th physics frame)."""
-FRAME_SIZE = 360
-"""Side of a frame picture in pixels."""
+FRAME_SIZE = 300
+"""Side of a frame picture in pixels (half the world, as `render_rollout_gif` draws by default)."""
 
 
 @dataclasses.dataclass
@@ -74,10 +74,22 @@ class ReplayStore:
                     "fps": SHOWN_FPS, "physics_fps": replay.fps, "frames": len(shown),
                     "times": [round(f / replay.fps, 4) for f in shown],
                     "clicks": [{**c.to_json(), "shown_frame": shown_index(c.frame)} for c in replay.clicks]}
-            self._replays[rid] = StoredReplay(rid, level, replay, shown, meta)
+            stored = StoredReplay(rid, level, replay, shown, meta)
+            self._replays[rid] = stored
             while len(self._replays) > self.capacity:
                 self._replays.popitem(last=False)
+        # draw the frames in order while the page starts playing (it asks for them in order)
+        threading.Thread(target=self._draw_all, args=(stored,), daemon=True).start()
         return meta
+
+    def _draw_all(self, stored: StoredReplay) -> None:
+        from vsfl.game.render import render_frame
+
+        for k, frame in enumerate(stored.shown):
+            if stored.id not in self._replays:  # dropped from the store: stop
+                return
+            if k not in stored.pictures:
+                stored.pictures[k] = png_bytes(render_frame(stored.level, stored.replay.frames[frame], FRAME_SIZE))
 
     def get(self, rid: str) -> StoredReplay:
         with self._lock:

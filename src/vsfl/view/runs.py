@@ -29,8 +29,8 @@ RUN_FILE = "run.json"
 METRICS_FILE = "metrics.jsonl"
 EVAL_FILE = "eval.jsonl"
 SWEEP_FILE = "sweep.json"
-NOT_LABELS = {"iteration", "train_steps", "score_steps", "episodes", "greedy"}
-"""Keys of an eval line without a "/" that are not lane labels."""
+NOT_LABELS = {"iteration", "train_steps", "score_steps", "episodes", "greedy", "score", "size"}
+"""Keys of an eval or buffer line without a "/" that are not lane labels (nor are lists)."""
 
 
 def _read_jsonl(path: Path) -> list[dict]:
@@ -54,7 +54,7 @@ def is_run_folder(path: Path) -> bool:
 
 def lane_key(line: Mapping[str, Any]) -> str:
     """A lane's label as a short string: "seed 0", "seed 1 level 3"."""
-    labels = {k: v for k, v in line.items() if "/" not in k and k not in NOT_LABELS}
+    labels = {k: v for k, v in line.items() if "/" not in k and k not in NOT_LABELS and not isinstance(v, list)}
     return " ".join(f"{k} {v}" for k, v in sorted(labels.items())) or "lane"
 
 
@@ -132,7 +132,7 @@ class RunFolder:
     # ------------------------------------------------------------------------ training curves
     def metric_names(self) -> list[str]:
         names: set[str] = set()
-        for line in self._lines(METRICS_FILE)[:200]:
+        for line in self._lines(METRICS_FILE):
             names.update(k for k, v in line.items() if "/" in k and (isinstance(v, (int, float)) or v is None))
         return sorted(names)
 

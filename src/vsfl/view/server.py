@@ -35,7 +35,7 @@ class Handler(http.server.BaseHTTPRequestHandler):
     server: ViewServer
     protocol_version = "HTTP/1.1"
 
-    def do_GET(self) -> None:  # noqa: N802 (http.server's name)
+    def do_GET(self) -> None:  # http.server's name for the GET handler
         path = urlsplit(self.path).path
         if path in ("/", "/index.html"):
             self._static("index.html")
@@ -46,7 +46,7 @@ class Handler(http.server.BaseHTTPRequestHandler):
         elif path.startswith("/api/"):
             try:
                 status, kind, body, headers = self.server.app.handle(self.path)
-            except Exception as exc:  # a bug must not take the server down; the page shows the line
+            except Exception as exc:  # noqa: BLE001 (a bug must not take the server down; the page shows the line)
                 self.server.errors.append(f"{type(exc).__name__}: {exc}")
                 status, kind, body, headers = 500, "application/json", \
                     b'{"error": "internal error in vsfl view (see the terminal)"}', {}
@@ -64,15 +64,18 @@ class Handler(http.server.BaseHTTPRequestHandler):
         self._send(200, STATIC_TYPES[suffix], body, {"Cache-Control": "no-cache"})
 
     def _send(self, status: int, kind: str, body: bytes, headers: dict[str, str] | None = None) -> None:
-        self.send_response(status)
-        self.send_header("Content-Type", kind)
-        self.send_header("Content-Length", str(len(body)))
-        for key, value in (headers or {}).items():
-            self.send_header(key, value)
-        self.end_headers()
-        self.wfile.write(body)
+        try:
+            self.send_response(status)
+            self.send_header("Content-Type", kind)
+            self.send_header("Content-Length", str(len(body)))
+            for key, value in (headers or {}).items():
+                self.send_header(key, value)
+            self.end_headers()
+            self.wfile.write(body)
+        except (BrokenPipeError, ConnectionResetError):  # the page went away (a new page, a closed tab)
+            self.close_connection = True
 
-    def log_message(self, format: str, *args) -> None:  # noqa: A002 (http.server's name)
+    def log_message(self, format: str, *args) -> None:
         if self.server.verbose:
             super().log_message(format, *args)
 

@@ -52,13 +52,17 @@ function num(v, digits = 3) {
   return Math.abs(v) >= 1000 ? Math.round(v).toLocaleString("en") : Number(v.toPrecision(digits)).toString();
 }
 function main() { return document.getElementById("main"); }
+function fill(el, ...children) {  // replaceChildren, leaving out null, undefined and false
+  el.replaceChildren(...children.flat().filter((c) => c !== null && c !== undefined && c !== false));
+  return el;
+}
 function setPage(title, crumbs, ...content) {
   document.title = `${title} · vsfl view`;
   const c = document.getElementById("crumbs");
   c.replaceChildren(...crumbs.flatMap(([text, href]) => [" / ", href ? h("a", { href }, text) : text]));
-  main().replaceChildren(...content);
+  fill(main(), ...content);
 }
-function showError(err) { main().replaceChildren(h("p", { class: "error", id: "page-error" }, String(err.message || err))); }
+function showError(err) { fill(main(), h("p", { class: "error", id: "page-error" }, String(err.message || err))); }
 function every(ms, fn) { const t = setInterval(fn, ms); pageTimers.push(t); return t; }
 
 // ------------------------------------------------------------------------------ charts
@@ -276,8 +280,8 @@ async function logView(cid, data, header, tabs, crumbs) {
 async function levelPage(cid, index) {
   const data = await api(`/api/collection/${cid}/level/${index}`);
   const c = data.collection, row = data.row;
-  const picture = `/api/collection/${cid}/level/${index}/picture.png?size=360`;
-  const img = h("img", { id: "replay-frame", src: picture, "data-frame": "-1", width: 360, height: 360, alt: row.name });
+  const picture = `/api/collection/${cid}/level/${index}/picture.png?size=300`;
+  const img = h("img", { id: "replay-frame", src: picture, "data-frame": "-1", width: 300, height: 300, alt: row.name });
   const slider = h("input", { type: "range", id: "replay-slider", min: 0, max: 0, value: 0, disabled: true });
   const playButton = h("button", { id: "replay-play", disabled: true }, "pause");
   const label = h("span", { id: "replay-label", class: "muted" }, "the level as it starts");
@@ -285,11 +289,24 @@ async function levelPage(cid, index) {
   const status = h("p", { id: "replay-status", class: "muted" }, "choose a plan or a policy and press play");
   const outcome = h("div", { id: "replay-outcome" });
   const gif = h("a", { id: "gif-link", style: "display:none" }, "download the GIF");
-  let replay = null, frame = 0, playing = false, timer = null, hold = 0;
+  let replay = null, frame = 0, playing = false, hold = 0, images = [];
 
+  function preload() {  // the frames in order, three requests at a time (the server draws them)
+    const id = replay.id, count = replay.frames;
+    images = new Array(count);
+    let next = 0;
+    const one = () => {
+      if (next >= count || replay.id !== id) return;
+      const k = next++, im = new Image();
+      im.onload = () => { images[k] = im; one(); };
+      im.onerror = one;
+      im.src = `/api/replay/${id}/frame/${k}.png`;
+    };
+    for (let i = 0; i < 3; i++) one();
+  }
   function show(k) {
     frame = k;
-    img.src = `/api/replay/${replay.id}/frame/${k}.png`;
+    img.src = images[k] ? images[k].src : `/api/replay/${replay.id}/frame/${k}.png`;
     img.dataset.frame = String(k);
     slider.value = k;
     label.textContent = `frame ${k + 1} / ${replay.frames} · t = ${replay.times[k].toFixed(2)} s`;
@@ -304,9 +321,9 @@ async function levelPage(cid, index) {
       show(0);
       return;
     }
-    show(frame + 1);
+    if (images[frame + 1]) show(frame + 1);  // else wait until the server has drawn it
   }
-  const TW = 360, TL = 8;
+  const TW = 300, TL = 8;
   function timelineX(t) { return TL + (t / 15) * (TW - 2 * TL); }
   function drawTimeline() {
     const svgEl = s("svg", { width: TW, height: 46, id: "timeline-svg" });
@@ -339,14 +356,14 @@ async function levelPage(cid, index) {
     slider.disabled = false;
     playButton.disabled = false;
     playButton.textContent = "pause";
-    for (let k = 0; k < replay.frames; k++) new Image().src = `/api/replay/${replay.id}/frame/${k}.png`;  // preload
+    preload();
     drawTimeline();
     const what = replay.mode === "plan" ? `plan ${JSON.stringify(replay.plan)}` :
       `${replay.run_name} checkpoint ${replay.iteration}, lane ${replay.lane} (${Object.entries(replay.lane_label).map(([k, v]) => `${k} ${v}`).join(", ")}), ` +
       `${replay.greedy ? "greedy" : `stochastic, seed ${replay.seed}`}`;
     status.textContent = `${what}: ${replay.solved ? `solved at ${replay.time_s.toFixed(2)} s` : "not solved in 15 s"} (pymunk reference)`;
     status.className = replay.solved ? "ok" : "";
-    outcome.replaceChildren(
+    fill(outcome,
       replay.note ? h("p", { class: "note" }, replay.note) : null,
       replay.actions ? h("p", { class: "muted" }, `actions per 0.4 s decision: ${replay.actions.join(" ")}`) : null,
       h("p", { class: "muted" }, `${replay.clicks.length} click(s): ` + (replay.clicks.map((k) =>
@@ -359,7 +376,7 @@ async function levelPage(cid, index) {
   }
   slider.addEventListener("input", () => { if (replay) { playing = false; playButton.textContent = "play"; show(Number(slider.value)); } });
   playButton.addEventListener("click", () => { playing = !playing; playButton.textContent = playing ? "pause" : "play"; });
-  timer = every(Math.round(1000 / 15), tick);
+  every(Math.round(1000 / 15), tick);
 
   // plan controls
   const planText = h("textarea", { id: "plan-text", rows: 2 }, JSON.stringify(data.plans[0].plan));
