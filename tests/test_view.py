@@ -463,6 +463,7 @@ def check_clean_and_not_blank(browser, shots: Path, name: str, min_colours: int 
     assert counts[-1] < 0.97 * image.width * image.height, f"{name}: one colour fills the page"
 
 
+@pytest.mark.slow
 def test_pages_in_a_headless_browser(browser, served, app, tmp_path):
     from selenium.webdriver.common.by import By
 

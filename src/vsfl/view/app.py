@@ -34,6 +34,7 @@ Endpoints (GET; JSON unless said; errors are ``{"error": "..."}`` with status 40
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import threading
@@ -76,6 +77,7 @@ class App:
         self.sweeps: dict[str, dict[str, Any]] = {}
         self.replays = ReplayStore()
         self._derived: dict[str, dict[str, Any]] = {}
+        self._float32_hashes: dict[str, list[str | None]] = {}
         self._lock = threading.RLock()
         if specs:
             for spec in specs:
@@ -176,8 +178,8 @@ class App:
                         lambda cid: L.buffer_collection(cid, run.name, buffer_file, self.measures)).id
                 return derived
             notes: list[str] = []
-            pool_id = None
-            for file in ("pool.json", "levels.json"):
+            pool_id = self._original_pool(run)
+            for file in () if pool_id else ("pool.json", "levels.json"):
                 if (run.path / file).is_file():
                     try:
                         pool_id = self._register(lambda cid, f=file: L.levels_collection(
@@ -197,6 +199,26 @@ class App:
                     notes.append(str(exc))
             self._derived[run.id] = {"pool": pool_id, "sets": sets, "buffer": buffer_id, "notes": notes}
             return self._derived[run.id]
+
+    def _original_pool(self, run: RunFolder) -> str | None:
+        """The pool file a V- run trained on (run.json's pool path), as a pool collection (its
+        records, log and scores), when it still holds exactly the levels of the run's pool.json
+        snapshot; else None (the snapshot is shown instead)."""
+        where = (run.record.get("pool") or {}).get("path")
+        snapshot = run.path / "pool.json"
+        if not where or not str(where).endswith(".jsonl") or not Path(where).is_file() or not snapshot.is_file():
+            return None
+        try:
+            digests = L.levels_collection("", snapshot, self.measures).hashes
+            for c in self.collections.values():
+                if c.kind == "pool" and c.size == len(digests) and c.hashes == digests:
+                    return c.id
+            pool = L.pool_collection("", Path(where), self.measures)
+        except UserError:
+            return None
+        if pool.hashes != digests:
+            return None
+        return self._register(lambda cid: dataclasses.replace(pool, id=cid)).id
 
     def _eval_set_collections(self, run: RunFolder, pool_id: str | None, notes: list[str]) -> dict[str, str]:
         from vsfl.experiments.testsets import content_hash, load_level_set
@@ -218,32 +240,31 @@ class App:
         specs = list(evaluation.get("levels") or [])
         out = {}
         for name in (evaluation.get("sets") or {}):
-            candidates = [name] + specs
-            found = None
-            for spec in candidates:
+            found = _suite_levels(name)
+            for spec in [] if found is not None else [name, *specs]:
                 try:
                     level_set = load_level_set(spec)
                 except UserError:
                     continue
                 if level_set.name == name:
-                    found = level_set
+                    found = list(zip(level_set.names, level_set.levels))
                     break
             if found is None:
                 notes.append(f"test set {name}: its levels cannot be found any more; the heat map shows level positions")
                 continue
-            if hashes.get(name) and content_hash(found.levels) != hashes[name]:
+            if hashes.get(name) and content_hash([lv for _, lv in found]) != hashes[name]:
                 notes.append(f"test set {name}: its levels changed since the run (hash {hashes[name]}, now "
-                             f"{content_hash(found.levels)}); the heat map shows level positions")
+                             f"{content_hash([lv for _, lv in found])}); the heat map shows level positions")
                 continue
-            digests = [lv.stable_hash() for lv in found.levels]
+            digests = [lv.stable_hash() for _, lv in found]
             existing = next((c for c in self.collections.values() if c.size == len(digests) and c.hashes == digests),
                             None)
             if existing is not None:
                 out[name] = existing.id
                 continue
-            out[name] = self._register(lambda cid, s=found: L.Collection(
-                id=cid, kind="suite", name=s.name, path=None, names=list(s.names), levels=list(s.levels),
-                info=[{} for _ in s.names], measures=self.measures)).id
+            out[name] = self._register(lambda cid, named=found, name=name: L.Collection(
+                id=cid, kind="suite", name=name, path=None, names=[n for n, _ in named], levels=[lv for _, lv in named],
+                info=[{} for _ in named], measures=self.measures)).id
         return out
 
     def policies(self) -> list[dict[str, Any]]:
@@ -374,6 +395,30 @@ class App:
                                        label={"run": run.id, "run_name": run.name, "method": run.method})
         raise UserError("replay: give plan=[[time_s, block], ...] or run=RUN (with checkpoint, lane, greedy, seed)")
 
+    def _levels_by_hash(self, pool: L.Collection | None, buffer_id: str | None) -> dict[str, tuple[str, int]]:
+        """level hash -> (collection id, index): the run's pool levels first, as written and as a
+        buffer holds them (float32 coordinates, `to_level(from_level(.))`), then its buffer levels."""
+        from vsfl.game.level_arrays import UnsupportedLevel, from_level, to_level
+
+        by_hash: dict[str, tuple[str, int]] = {}
+        if pool is not None:
+            if pool.id not in self._float32_hashes:
+                rounded = []
+                for level in pool.levels:
+                    try:
+                        rounded.append(to_level(from_level(level)).stable_hash())
+                    except UnsupportedLevel:
+                        rounded.append(None)
+                self._float32_hashes[pool.id] = rounded
+            for i, (digest, rounded) in enumerate(zip(pool.hashes, self._float32_hashes[pool.id])):
+                by_hash.setdefault(digest, (pool.id, i))
+                if rounded is not None:
+                    by_hash.setdefault(rounded, (pool.id, i))
+        if buffer_id is not None:
+            for i, digest in enumerate(self.collections[buffer_id].hashes):
+                by_hash.setdefault(digest, (buffer_id, i))
+        return by_hash
+
     def run_page(self, run: RunFolder) -> dict[str, Any]:
         from vsfl.experiments import headroom
 
@@ -392,19 +437,8 @@ class App:
         derived = self.run_collections(run)
         data = run.buffer()
         pool = self.collections.get(derived["pool"]) if derived["pool"] else None
-        by_hash: dict[str, tuple[str, int]] = {}
-        if pool is not None:  # pool levels first, as written and as the buffer holds them (float32 coordinates)
-            from vsfl.game.level_arrays import UnsupportedLevel, from_level, to_level
-
-            for i, (level, digest) in enumerate(zip(pool.levels, pool.hashes)):
-                by_hash.setdefault(digest, (pool.id, i))
-                try:
-                    by_hash.setdefault(to_level(from_level(level)).stable_hash(), (pool.id, i))
-                except UnsupportedLevel:
-                    continue
-        if derived["buffer"] is not None:
-            for i, digest in enumerate(self.collections[derived["buffer"]].hashes):
-                by_hash.setdefault(digest, (derived["buffer"], i))
+        named_by_hash = any("hash" in e for snapshot in data["snapshots"] for e in snapshot["entries"])
+        by_hash = self._levels_by_hash(pool, derived["buffer"]) if named_by_hash else {}
         for snapshot in data["snapshots"]:
             for entry in snapshot["entries"]:
                 if "pool_index" in entry and pool is not None and 0 <= entry["pool_index"] < pool.size:
@@ -412,6 +446,21 @@ class App:
                 elif "hash" in entry and entry["hash"] in by_hash:
                     entry["collection"], entry["index"] = by_hash[entry["hash"]]
         return {"method": run.method, **data, "collections": derived}
+
+
+def _suite_levels(name: str) -> list | None:
+    """The (name, level) pairs of suite `name` that the JAX backend runs, as a run's test set
+    holds them (`testsets.level_set` leaves the others out), read without building JAX arrays;
+    None when `name` is no present suite."""
+    from vsfl.game.level import fast_backend_refusal
+    from vsfl.generators.suites import load_suite, suite_path
+
+    if "/" in name or not suite_path(name).is_file():
+        return None
+    try:
+        return [(n, lv) for n, lv in load_suite(name) if fast_backend_refusal(lv) is None]
+    except UserError:
+        return None
 
 
 def _int(text: str, what: str) -> int:

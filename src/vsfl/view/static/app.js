@@ -75,6 +75,12 @@ function niceTicks(lo, hi, count = 5) {
   return out;
 }
 
+function tickLabel(t, ticks) {  // as many decimals as the tick step needs
+  const step = ticks.length > 1 ? Math.abs(ticks[1] - ticks[0]) : 1;
+  if (Math.abs(t) >= 1000) return Math.round(t).toLocaleString("en");
+  return t.toFixed(Math.max(0, Math.min(8, -Math.floor(Math.log10(step) + 1e-9))));
+}
+
 // series: [{label, colour, points: [[x, y]], dashed}]; options: title, xLabel, yMin, yMax, width, height, percent
 function lineChart(series, options = {}) {
   const W = options.width || 460, H = options.height || 260, L = 58, R = 12, T = 26, B = 40;
@@ -91,13 +97,14 @@ function lineChart(series, options = {}) {
   if (y1 === y0) { y0 -= 0.5; y1 += 0.5; }
   const X = (x) => L + (x - x0) / (x1 - x0) * (W - L - R), Y = (y) => T + (1 - (y - y0) / (y1 - y0)) * (H - T - B);
   const axis = s("g", { class: "axis" });
-  for (const t of niceTicks(y0, y1)) {
+  const yTicks = niceTicks(y0, y1), xTicks = niceTicks(x0, x1);
+  for (const t of yTicks) {
     axis.append(s("line", { class: "grid", x1: L, x2: W - R, y1: Y(t), y2: Y(t) }));
-    axis.append(s("text", { x: L - 4, y: Y(t) + 4, "text-anchor": "end" }, options.percent ? pct(t, 0) : num(t)));
+    axis.append(s("text", { x: L - 4, y: Y(t) + 4, "text-anchor": "end" }, options.percent ? pct(t, 0) : tickLabel(t, yTicks)));
   }
-  for (const t of niceTicks(x0, x1)) {
+  for (const t of xTicks) {
     axis.append(s("line", { x1: X(t), x2: X(t), y1: H - B, y2: H - B + 4 }));
-    axis.append(s("text", { x: X(t), y: H - B + 16, "text-anchor": "middle" }, num(t)));
+    axis.append(s("text", { x: X(t), y: H - B + 16, "text-anchor": "middle" }, tickLabel(t, xTicks)));
   }
   axis.append(s("path", { d: `M${L},${T}V${H - B}H${W - R}`, fill: "none" }));
   axis.append(s("text", { x: (L + W - R) / 2, y: H - 6, "text-anchor": "middle" }, options.xLabel || ""));
@@ -513,7 +520,7 @@ function drawHeatmaps(run, evals, box) {
     const firstOf = (row) => { for (const v of row) if (v !== null) return v; return 0; };
     if (orderSel.value === "last") order.sort((a, b) => lastOf(matrix[b]) - lastOf(matrix[a]));
     if (orderSel.value === "gain") order.sort((a, b) => (lastOf(matrix[b]) - firstOf(matrix[b])) - (lastOf(matrix[a]) - firstOf(matrix[a])));
-    const cols = set.evals.length, cell = Math.max(4, Math.min(18, Math.floor(900 / Math.max(cols, 1))));
+    const cols = set.evals.length, cell = Math.max(4, Math.min(40, Math.floor(900 / Math.max(cols, 1))));
     const rowH = matrix.length > 120 ? 4 : matrix.length > 60 ? 7 : 12, LW = rowH >= 12 ? 150 : 40, TOP = 30;
     const svgEl = s("svg", { width: LW + cols * cell + 10, height: TOP + matrix.length * rowH + 10, id: "heatmap-svg" });
     set.evals.forEach((e, j) => {
@@ -616,6 +623,7 @@ async function route() {
   pageTimers.forEach(clearInterval);
   pageTimers = [];
   const parts = location.hash.replace(/^#\/?/, "").split("/").filter(Boolean);
+  window.scrollTo(0, 0);
   try {
     if (!parts.length) await homePage();
     else if (parts[0] === "collection") await collectionPage(parts[1], parts[2]);
