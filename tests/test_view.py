@@ -168,6 +168,24 @@ def test_command_line_bad_input_exits_2_with_one_line(tmp_path):
     assert result.stderr.strip().count("\n") == 0 and "no such file or folder" in result.stderr
 
 
+@pytest.mark.slow
+def test_the_command_serves_on_loopback_and_prints_its_url(tmp_path):
+    import subprocess
+    import sys
+
+    process = subprocess.Popen([sys.executable, "-m", "vsfl.cli", "view", "handmade"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    try:
+        line = process.stdout.readline()
+        match = re.match(r"vsfl view: (http://127\.0\.0\.1:(\d+)/) ", line)
+        assert match and int(match.group(2)) > 0, line + process.stderr.read() if process.poll() is not None else line
+        items = json.loads(urllib.request.urlopen(match.group(1) + "api/items", timeout=60).read())
+        assert [c["name"] for c in items["collections"]] == ["handmade"]
+    finally:
+        process.terminate()
+        process.wait(timeout=60)
+
+
 # ------------------------------------------------------------------------------ pools and suites
 def test_pool_rows_carry_source_headroom_and_score(app, small_pool):
     data = ok(app, "/api/collection/c0")

@@ -31,7 +31,7 @@ def view(
     server = make_server(app, port, verbose)
     url = url_of(server)
     shown = (f"{len(app.collections)} pool(s)/suite(s), {len(app.runs)} run(s), {len(app.sweeps)} sweep(s)")
-    typer.echo(f"vsfl view: {url}  ({shown}; Ctrl-C stops)", err=False)
+    print(f"vsfl view: {url}  ({shown}; Ctrl-C stops)", flush=True)  # flushed: a script may read it from a pipe
     if open_browser:
         import webbrowser
 

@@ -273,8 +273,9 @@ class App:
         for run in self.runs.values():
             checkpoints = run.checkpoints()
             if checkpoints:
+                seeds = run.record.get("seeds") or []
                 out.append({"run": run.id, "name": run.name, "method": run.method, "checkpoints": checkpoints,
-                            "seeds": run.record.get("seeds")})
+                            "seeds": seeds, "lanes": len(seeds) if run.kind == "train" else None})
         return out
 
     # ------------------------------------------------------------------------ the API

@@ -401,7 +401,7 @@ async function levelPage(cid, index) {
     const fill = () => {
       const p = data.policies[runSel.value];
       ckSel.replaceChildren(...p.checkpoints.slice().reverse().map((k) => h("option", { value: k }, `iteration ${k}`)));
-      lane.max = p.seeds ? p.seeds.length - 1 : null;
+      if (p.lanes) lane.max = p.lanes - 1; else lane.removeAttribute("max");  // fine-tuning: seeds x levels
     };
     runSel.addEventListener("input", fill);
     fill();
