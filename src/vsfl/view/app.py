@@ -147,9 +147,8 @@ class App:
             return rid
 
     def items(self) -> dict[str, Any]:
-        return {"collections": [{k: v for k, v in c.summary().items() if k in
-                                 ("id", "kind", "name", "path", "levels", "meta", "has_log")}
-                                for c in self.collections.values()],
+        return {"collections": [{"id": c.id, "kind": c.kind, "name": c.name, "path": c.path, "levels": c.size,
+                                 "meta": c.meta, "has_log": c.log_path is not None} for c in self.collections.values()],
                 "runs": [r.summary() for r in self.runs.values()],
                 "sweeps": [{k: v for k, v in s.items() if k != "meta"} for s in self.sweeps.values()]}
 
