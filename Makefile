@@ -30,9 +30,9 @@ $(VENV)/.installed: pyproject.toml | $(BIN)/python
 # AVX-512 build) is rebuilt; --no-cache-dir keeps pip from reusing a wheel compiled with them.
 $(VENV)/.installed-test-$(LLAMA_CPU): pyproject.toml | $(BIN)/python
 	rm -f $(VENV)/.installed-test-*
-	$(BIN)/pip install -q -e '.[test]'
+	$(BIN)/pip install -q -e '.[test,ray]'
 	$(BIN)/pip install -q --no-cache-dir --force-reinstall --no-deps 'llama-cpp-python==0.3.36'
-	$(BIN)/pip install -q -e '.[test,vlm-local]'
+	$(BIN)/pip install -q -e '.[test,vlm-local,ray]'
 	touch $@ $(VENV)/.installed
 
 install: $(VENV)/.installed
@@ -42,7 +42,7 @@ install-test: $(VENV)/.installed-test-$(LLAMA_CPU)
 demo: install
 	$(BIN)/vsfl demo -o out/demo
 
-# The tests (installs the test dependencies and the embedded model's extra first).
+# The tests (installs the test dependencies, the embedded model's extra and Ray, for vsfl sweep, first).
 test: install-test
 	$(BIN)/python -m pytest
 

@@ -38,7 +38,7 @@ def _console():
     return Console(stderr=True)
 
 
-def _suites_option(value: str | None) -> list[str] | None:
+def suites_option(value: str | None) -> list[str] | None:
     """"a,b" -> [a, b]; "none" -> []; None -> None (every present suite)."""
     if value is None:
         return None
@@ -89,19 +89,17 @@ def train(
     fresh = None
     if not resume and (out / train_run.RUN_FILE).is_file():
         # The same command run again (after a kill): continue the run when its run.json matches.
-        train_run.load_run(out)  # a training run's folder at all
         fresh = train_run.resolve_spec(
             method, preset=preset or "cpu", steps=steps, seeds=1 if seeds is None else seeds, pool=pool, lr=lr,
-            eval_every=eval_every, eval_suites=_suites_option(eval_suites), eval_levels=eval_levels,
+            eval_every=eval_every, eval_suites=suites_option(eval_suites), eval_levels=eval_levels,
             eval_episodes=eval_episodes, lane_mode=lanes or "vmap", curriculum=curriculum)
-        changed = train_run.differences(out, fresh[0])
-        if changed:
-            shown = "; ".join(changed[:3]) + ("; ..." if len(changed) > 3 else "")
-            raise UserError(f"{out} holds another run ({shown}): continue that run with "
-                            f"`vsfl train --out {shlex.quote(str(out))} --resume`, or give another --out")
-        from vsfl.ppo import checkpoint
-
-        if checkpoint.iterations(out):
+        try:
+            mode = train_run.continuation(out, fresh[0], note=lambda m: console.print(
+                f"note: {m}", soft_wrap=True, highlight=False, markup=False))
+        except train_run.OtherRun as exc:
+            raise UserError(f"{exc}: continue that run with `vsfl train --out {shlex.quote(str(out))} --resume`, "
+                            "or give another --out") from None
+        if mode == "resume":
             resume = True
             console.print(f"{out} holds this run (its run.json matches the command): resuming it",
                           soft_wrap=True, highlight=False, markup=False)
@@ -127,7 +125,7 @@ def train(
     else:
         spec, level_pool = train_run.resolve_spec(
             method, preset=preset or "cpu", steps=steps, seeds=1 if seeds is None else seeds, pool=pool, lr=lr,
-            eval_every=eval_every, eval_suites=_suites_option(eval_suites), eval_levels=eval_levels,
+            eval_every=eval_every, eval_suites=suites_option(eval_suites), eval_levels=eval_levels,
             eval_episodes=eval_episodes, lane_mode=lanes or "vmap", curriculum=curriculum)
     config = spec.ppo
     pool_note = "" if level_pool is None else f", pool {spec.pool['path']} ({level_pool.size} levels, hash {spec.pool['hash']})"
@@ -141,7 +139,7 @@ def train(
 
 
 def evaluate(
-    path: Annotated[Path, typer.Argument(metavar="RUN_DIR|CKPT", help="A run folder (its latest checkpoint) or one checkpoint folder.")],
+    path: Annotated[Path, typer.Argument(metavar="RUN_DIR|CKPT|SWEEP_DIR", help="A run folder (its latest checkpoint), one checkpoint folder or a sweep folder (each run's latest).")],
     suite: Annotated[list[str] | None, typer.Option("--suite", help="Test suite (repeatable) [default: all present, unless --levels].")] = None,
     levels: Annotated[list[str] | None, typer.Option(help="Test levels: a folder of level files, a pool or suite file (repeatable).")] = None,
     episodes: Annotated[int, typer.Option(help="Episodes per level (stochastic policy).", callback=POSITIVE)] = 20,
@@ -156,9 +154,13 @@ def evaluate(
     """Zero-shot success of a checkpoint, per level and per set, for every seed of the run; with
     --cvar, its success on fresh generated levels and the mean over the worst alpha of them."""
     from vsfl.experiments import evaluate as ev
+    from vsfl.experiments.sweep import is_sweep
     from vsfl.experiments.testsets import evaluation_sets
     from vsfl.ppo import checkpoint
 
+    if is_sweep(path):
+        _evaluate_sweep(path, suite, levels, episodes, greedy, out, seed, cvar, cvar_levels, cvar_generator, alpha)
+        return
     root, iteration = checkpoint.locate(path)
     checkpoint.load_config(root / str(iteration))  # a damaged checkpoint fails here, before any work
     if out is not None and out.exists() and not out.is_dir():
@@ -179,6 +181,53 @@ def evaluate(
 
     Console().print(ev.result_table(result))
     console.print("wrote " + ", ".join(str(p) for p in written))
+
+
+def _evaluate_sweep(path: Path, suite, levels, episodes: int, greedy: bool, out: Path | None, seed: int, cvar: bool,
+                    cvar_levels: int, cvar_generator: str, alpha) -> None:
+    """`vsfl eval SWEEP_DIR`: every run of the sweep (its latest checkpoint), written to
+    OUT/METHOD/seed-S/ (OUT: --out, else SWEEP_DIR/eval), and per method the seeds together
+    (`merge_results`) in OUT/METHOD/, one table each; with --cvar, each run's CVaR."""
+    from rich.console import Console
+
+    from vsfl.experiments import evaluate as ev
+    from vsfl.experiments.sweep import sweep_runs
+    from vsfl.experiments.testsets import evaluation_sets
+    from vsfl.ppo import checkpoint
+
+    target = out if out is not None else path / "eval"
+    if target.exists() and not target.is_dir():
+        raise UserError(f"--out {target} is a file; a folder for the sweep's evaluations is expected there")
+    located = []
+    for method, run_seed, folder in sweep_runs(path):
+        try:
+            root, iteration = checkpoint.locate(folder)
+        except UserError:
+            raise UserError(f"sweep {path}: {method}/seed-{run_seed} has no checkpoint yet (rerun its `vsfl sweep` "
+                            "command)") from None
+        checkpoint.load_config(root / str(iteration))  # a damaged checkpoint fails here, before any work
+        located.append((method, run_seed, root, iteration))
+    if cvar:
+        for method, run_seed, root, iteration in located:
+            _evaluate_cvar(root, iteration, target / method / f"seed-{run_seed}", episodes, seed, cvar_levels,
+                           cvar_generator, alpha)
+        return
+    sets, notes = evaluation_sets(suite if suite else (None if not levels else []), levels)
+    console = _console()
+    for note in notes:
+        console.print(f"note: {note}")
+    by_method: dict[str, list[dict]] = {}
+    written = []
+    for method, run_seed, root, iteration in located:
+        result = ev.evaluate_checkpoint(root / str(iteration), sets, episodes=episodes, greedy=greedy, seed=seed,
+                                        notes=notes)
+        written += ev.write_result(target / method / f"seed-{run_seed}", result)
+        by_method.setdefault(method, []).append(result)
+    for method, results in by_method.items():
+        merged = ev.merge_results(results)
+        written += ev.write_result(target / method, merged)
+        Console().print(ev.result_table(merged))
+    console.print(f"wrote {len(written)} files in {target} (per run: METHOD/seed-S/; per method: METHOD/)")
 
 
 def _evaluate_cvar(root: Path, iteration: int, out: Path | None, episodes: int, seed: int, levels: int,
@@ -238,7 +287,7 @@ def finetune(
 
 
 def plot(
-    runs: Annotated[list[Path], typer.Argument(metavar="RUN_DIR...", help="Training and fine-tuning run folders.")],
+    runs: Annotated[list[Path], typer.Argument(metavar="RUN_DIR...", help="Training and fine-tuning run folders, and sweep folders (one run per method).")],
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for the PNGs and summary.md.")] = None,
     label: Annotated[list[str] | None, typer.Option(help="Legend label per run, in order (repeatable).")] = None,
 ) -> None:

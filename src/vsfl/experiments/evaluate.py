@@ -238,6 +238,30 @@ def write_result(out_dir: str | Path, result: dict[str, Any]) -> list[Path]:
     return [out / "eval.json", out / "eval.csv"]
 
 
+def merge_results(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Several `evaluate_checkpoint` results on the same sets (the seeds of one method of a
+    sweep, one run folder each) as one: lanes, step counters and per-lane success side by side
+    and the summary over every lane; "checkpoint" and "iteration" become lists, one per run."""
+    if not results:
+        raise UserError("no evaluation results to merge")
+    first = results[0]
+    names = list(first["sets"])
+    for result in results[1:]:
+        if list(result["sets"]) != names or any(result["sets"][n]["hash"] != first["sets"][n]["hash"] for n in names):
+            raise UserError(f"{result['checkpoint']} was evaluated on other levels than {first['checkpoint']}")
+
+    def joined(key: str):
+        values = [r.get(key) for r in results]
+        return None if any(v is None for v in values) else [x for v in values for x in v]
+
+    sets = {n: {**first["sets"][n], "success": [row for r in results for row in r["sets"][n]["success"]]}
+            for n in names}
+    return {**first, "checkpoint": [r["checkpoint"] for r in results], "iteration": [r["iteration"] for r in results],
+            "lanes": [lane for r in results for lane in r["lanes"]], "train_steps": joined("train_steps"),
+            "score_steps": joined("score_steps"), "notes": list(dict.fromkeys(n for r in results for n in r["notes"])),
+            "sets": sets, "summary": summarise({n: np.asarray(d["success"], dtype=float) for n, d in sets.items()})}
+
+
 def result_table(result: dict[str, Any]):
     """A rich Table: set, levels, success mean +- standard error over lanes, the set's random
     policy and solvable share (headroom; n/a without a matching headroom file), per-lane means."""
@@ -245,7 +269,10 @@ def result_table(result: dict[str, Any]):
 
     lanes = len(result["lanes"])
     mode = "greedy" if result["greedy"] else f"{result['episodes']} stochastic episodes per level"
-    table = Table(title=f"zero-shot success ({mode}; {lanes} lane(s); checkpoint {result['iteration']})",
+    iteration = result["iteration"]
+    at = (f"checkpoints {', '.join(map(str, iteration))}" if isinstance(iteration, list) else f"checkpoint {iteration}")
+    method = f"{result['method']}: " if isinstance(iteration, list) and result.get("method") else ""
+    table = Table(title=f"{method}zero-shot success ({mode}; {lanes} lane(s); {at})",
                   caption="random policy: uniform random actions (the floor); solvable >=: share of levels with a "
                           "known solving plan (the ceiling is at least this); n/a: no headroom file for the set")
     for column in ("set", "levels", "success", "± s.e.", "random policy", "solvable ≥", "per lane"):

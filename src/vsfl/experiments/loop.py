@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -115,6 +116,30 @@ def read_run_file(path: Path) -> dict:
     if not isinstance(data, dict):
         raise UserError(f"{path}: not a run record (a JSON object expected)")
     return data
+
+
+def write_run_file(path: Path, record: dict) -> None:
+    """Write a run.json atomically (a temporary file renamed over), so that a kill leaves the
+    old file or the new one, never a cut one."""
+    path = Path(path)
+    temporary = path.with_name(f".{path.name}.tmp")
+    temporary.write_text(json.dumps(record, indent=1) + "\n")
+    os.replace(temporary, path)
+
+
+def run_finished(run_dir: str | Path) -> bool:
+    """Whether the run in `run_dir` has spent its budget: its newest checkpoint whose save
+    finished is intact and records "finished" (every lane done). False for a run without one,
+    or whose newest such checkpoint is damaged (a resume sorts that out)."""
+    finished_saves = [s for s in checkpoint.iterations(run_dir)
+                      if checkpoint.save_finished(checkpoint.checkpoint_root(run_dir) / str(s))]
+    if not finished_saves:
+        return False
+    try:
+        _, info = checkpoint.load_config(checkpoint.checkpoint_root(run_dir) / str(finished_saves[-1]))
+    except UserError:
+        return False
+    return info.get("finished") is True
 
 
 def console_note(console):

@@ -58,6 +58,9 @@ class RunData:
     evals: list[dict]
     snapshot: Any = dataclasses.field(default=None, repr=False)
     """A fine-tuning run's levels (levels.json), read on first use; False when unreadable."""
+    parts: list[Path] = dataclasses.field(default_factory=list)
+    """The run folders merged into this one (one method of a sweep, a folder per seed); empty
+    for a run read from one folder (`path`)."""
 
     @property
     def kind(self) -> str:
@@ -94,9 +97,33 @@ def read_run(path: str | Path) -> RunData:
     return RunData(path=path, info=info, label=_label(info), evals=evals)
 
 
+def read_sweep(path: str | Path) -> list[RunData]:
+    """A sweep folder (`vsfl sweep`'s sweep.json) as one run per method: the eval lines of its
+    seeds' run folders together (each line carries its seed), so that its curves are the mean
+    over seeds, as for a `vsfl train --seeds S` run. Raises `UserError` naming a run of the sweep
+    that has no evaluations yet."""
+    from vsfl.experiments.sweep import sweep_runs
+
+    groups: dict[str, list[RunData]] = {}
+    for method, _, folder in sweep_runs(path):
+        try:
+            groups.setdefault(method, []).append(read_run(folder))
+        except UserError as exc:
+            raise UserError(f"sweep {path}: {exc} (rerun its `vsfl sweep` command to finish it)") from None
+    merged = []
+    for method, runs in groups.items():
+        info = dict(runs[0].info, seeds=[s for run in runs for s in run.info.get("seeds", [])])
+        merged.append(RunData(path=Path(path) / method, info=info, label=runs[0].label,
+                              evals=[line for run in runs for line in run.evals], parts=[r.path for r in runs]))
+    return merged
+
+
 def read_runs(paths: Sequence[str | Path], labels: Sequence[str] | None = None) -> list[RunData]:
-    """Every run, labelled (given labels, else method; repeated labels get the folder name)."""
-    runs = [read_run(p) for p in paths]
+    """Every run, labelled (given labels, else method; repeated labels get the folder name). A
+    sweep folder gives one run per method (`read_sweep`); labels then name those, in order."""
+    from vsfl.experiments.sweep import is_sweep
+
+    runs = [run for p in paths for run in (read_sweep(p) if is_sweep(p) else [read_run(p)])]
     if labels:
         if len(labels) != len(runs):
             raise UserError(f"{len(labels)} labels for {len(runs)} runs")
@@ -447,11 +474,14 @@ def summary_markdown(runs: list[RunData]) -> str:
 
 
 def run_wall_seconds(run: RunData) -> float | None:
-    """The run's recorded wall time (timing.json's total over every process), or None."""
+    """The run's recorded wall time (timing.json's total over every process; a sweep's method:
+    summed over its seeds' folders), or None."""
     from vsfl.experiments.timing import read_timing
 
-    timing = read_timing(run.path)
-    return None if timing is None else float(timing.get("total_s", 0.0))
+    timings = [read_timing(path) for path in (run.parts or [run.path])]
+    if any(t is None for t in timings):
+        return None
+    return sum(float(t.get("total_s", 0.0)) for t in timings)
 
 
 def ci_markdown(runs: list[RunData]) -> str:

@@ -27,6 +27,7 @@ from vsfl.experiments.loop import (
     progress_of,
     read_run_file,
     run_loop,
+    write_run_file,
 )
 from vsfl.experiments.tensorboard import following
 from vsfl.experiments.testsets import LevelSet, write_levels
@@ -102,7 +103,7 @@ def start_or_resume(run_dir: str | Path, program: Program, hook: EvalHook | None
         if run_dir.exists() and any(run_dir.iterdir()) and not restart:
             raise UserError(f"{run_dir} is not empty; choose another folder (or --resume a run there)")
         run_dir.mkdir(parents=True, exist_ok=True)
-        (run_dir / RUN_FILE).write_text(json.dumps(record, indent=1) + "\n")
+        write_run_file(run_dir / RUN_FILE, record)  # first: a folder killed before its checkpoint restarts
         for name, levels in (level_files or {}).items():
             write_levels(run_dir / name, levels)
     try:

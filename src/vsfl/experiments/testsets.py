@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 from importlib import resources
 from pathlib import Path
 
@@ -179,7 +180,10 @@ def write_levels(path: Path, level_set_: LevelSet) -> None:
     """Snapshot a set into a JSON file readable by `load_level_set` ({"levels": [{"name",
     "level"}]}), so that a run keeps the exact levels it used (a pool file may grow)."""
     entries = [{"name": n, "level": level.to_dict()} for n, level in zip(level_set_.names, level_set_.levels)]
-    path.write_text(json.dumps({"name": level_set_.name, "levels": entries}) + "\n")
+    path = Path(path)
+    temporary = path.with_name(f".{path.name}.tmp")  # renamed over: a kill leaves no cut snapshot
+    temporary.write_text(json.dumps({"name": level_set_.name, "levels": entries}) + "\n")
+    os.replace(temporary, path)
 
 
 def read_levels(path: Path) -> LevelSet:

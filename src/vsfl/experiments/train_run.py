@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +35,7 @@ from vsfl.curriculum.registry import METHODS, POOL_METHODS, make_curriculum
 from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
 from vsfl.experiments import headroom
-from vsfl.experiments.loop import RUN_FILE, Program, check_run_folder
+from vsfl.experiments.loop import RUN_FILE, Program, check_run_folder, read_run_file
 from vsfl.experiments.presets import budget_config, get_preset, with_options
 from vsfl.experiments.runs import EvalHook, load_spec, start_or_resume
 from vsfl.experiments.testsets import (
@@ -44,6 +45,7 @@ from vsfl.experiments.testsets import (
     load_level_set,
     read_levels,
 )
+from vsfl.ppo import checkpoint
 from vsfl.ppo.config import PPOConfig
 from vsfl.ppo.train import TrainState, make_train, seed_keys
 
@@ -230,3 +232,51 @@ def differences(run_dir: str | Path, spec: TrainSpec) -> list[str]:
         else:
             found.append(f"{key}: {a!r} -> {b!r}")
     return found
+
+
+def _say(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+class OtherRun(UserError):
+    """The run folder `run_dir` holds a training run other than the one asked for; `changes`
+    lists how it differs ("field: stored -> given", `differences`)."""
+
+    def __init__(self, run_dir: str | Path, changes: list[str]):
+        self.run_dir, self.changes = Path(run_dir), list(changes)
+        shown = "; ".join(self.changes[:3]) + ("; ..." if len(self.changes) > 3 else "")
+        super().__init__(f"{run_dir} holds another run ({shown})")
+
+
+def continuation(run_dir: str | Path, spec: TrainSpec, note=None) -> str:
+    """How the training run `spec` goes on in `run_dir` (what the same `vsfl train` command
+    run again, and a `vsfl sweep` task, do):
+
+    * "fresh": no run.json there (a new or empty folder: `train` starts the run);
+    * "resume": run.json records this run and a checkpoint's save finished (`train` with
+      `resume=True` continues from the newest intact one; a finished run returns at once);
+    * "restart": run.json records this run but no checkpoint's save finished (killed before
+      its first checkpoint, or during it): `train` with `restart=True` starts it again. A
+      checkpoint cut by the kill (orbax committed, no manifest) is first moved to
+      checkpoints-damaged/, with one line to `note`.
+
+    Raises `OtherRun` when run.json records another run, `UserError` when it is not a training
+    run's record. Reads run.json only (not the pool snapshot, which a kill may have cut off)."""
+    run_dir = Path(run_dir)
+    path = run_dir / RUN_FILE
+    if not path.is_file():
+        return "fresh"
+    kind = read_run_file(path).get("kind")
+    if kind != "train":
+        raise UserError(f"{run_dir} is a {kind} run, not a training run")
+    changes = differences(run_dir, spec)
+    if changes:
+        raise OtherRun(run_dir, changes)
+    steps = checkpoint.iterations(run_dir)
+    if any(checkpoint.save_finished(checkpoint.checkpoint_root(run_dir) / str(s)) for s in steps):
+        return "resume"
+    for step in steps:
+        aside = checkpoint.set_aside(run_dir, step)
+        (note or _say)(f"checkpoint step {step} of {run_dir} was cut off while being saved (no manifest); "
+                        f"kept in {aside}")
+    return "restart"

@@ -381,6 +381,30 @@ def restore_state(path: str | Path, abstract_state: Any) -> tuple[Any, int]:
     return _restore_state_at(folder, abstract_state, status), int(folder.name)
 
 
+def save_finished(folder: str | Path) -> bool:
+    """Whether the save of checkpoint `folder` got to its end: it has a manifest, or it is a
+    legacy checkpoint (its config predates manifests). False for a save cut between orbax's
+    commit and the manifest (a kill mid-checkpoint) and for a folder without a readable config.
+    Does not check the files (`verify` does)."""
+    folder = Path(folder)
+    if (folder / MANIFEST).exists():
+        return True
+    try:
+        return _read_config_file(folder).get("integrity") != INTEGRITY
+    except DamagedCheckpoint:
+        return False
+
+
+def set_aside(run_dir: str | Path, step: int) -> Path:
+    """Move checkpoint `step` of `run_dir` to `<run>/checkpoints-damaged/<step>` (a new name if
+    that is taken; nothing is deleted). Returns where it went."""
+    run_dir = Path(run_dir)
+    aside = _unique(run_dir / DAMAGED_DIR / str(step))
+    aside.parent.mkdir(parents=True, exist_ok=True)
+    shutil.move(str(checkpoint_root(run_dir) / str(step)), str(aside))
+    return aside
+
+
 def _unique(path: Path) -> Path:
     candidate, n = path, 1
     while candidate.exists():
@@ -423,9 +447,7 @@ def resume_from(run_dir: str | Path, abstract_state: Any,
             damaged.append(exc)
             continue
         for exc in damaged:
-            aside = _unique(run_dir / DAMAGED_DIR / exc.folder.name)
-            aside.parent.mkdir(parents=True, exist_ok=True)
-            shutil.move(str(exc.folder), str(aside))
+            aside = set_aside(run_dir, int(exc.folder.name))
             (note or _say)(f"checkpoint step {exc.step} is damaged ({exc.file}: {exc.reason}); resuming from step "
                            f"{step} (the damaged one is kept in {aside})")
         return state, step, config, run_info
