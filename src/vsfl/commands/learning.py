@@ -3,10 +3,10 @@
     vsfl train --method dr|plr|accel|sfl|v-uniform|v-plr|v-accel|v-sfl [--pool POOL] --steps N
                --seeds S --out RUN_DIR [--preset cpu|paper|tiny] [--resume] [--eval-every K]
                [--eval-suites S,S|none] [--eval-levels PATH] [--eval-episodes E] [--lr LR]
-    vsfl eval RUN_DIR|CKPT [--suite S ...] [--levels PATH ...] [--episodes 20] [--greedy] [--out DIR]
+    vsfl eval RUN_DIR|CKPT|SWEEP_DIR [--suite S ...] [--levels PATH ...] [--episodes 20] [--greedy] [--out DIR]
     vsfl finetune --from RUN_DIR|CKPT|scratch --levels SUITE[,SUITE]|PATH --steps N --out DIR
                [--mode multi|single] [--critic-from RUN_DIR] [--preset cpu] [--resume]
-    vsfl plot RUN_DIR [RUN_DIR ...] --out DIR [--label NAME ...]
+    vsfl plot RUN_DIR|SWEEP_DIR [...] --out DIR [--label NAME ...]
     vsfl tensorboard RUN_DIR [RUN_DIR ...]   (also: --tensorboard on train and finetune)
 
 Bad arguments (unknown method or preset, a missing pool or checkpoint, --resume on a folder

@@ -25,6 +25,9 @@ and a "solvable (>=)" row. A run records its sets' content hashes (training: run
 "eval"/"hashes"; fine-tuning: the levels.json snapshot); a set whose levels match no complete
 headroom file, or whose runs disagree, shows "n/a" and no line.
 
+A sweep folder (`vsfl sweep`, `read_sweep`) gives one run per method: its seeds' run folders'
+eval lines together, so each method is drawn as a `vsfl train --seeds S` run would be.
+
 Metrics that are NaN or missing (null in the JSONL) are skipped.
 """
 
