@@ -4,10 +4,10 @@
                --seeds S --out RUN_DIR [--preset cpu|paper|tiny] [--resume] [--eval-every K]
                [--eval-suites S,S|none] [--eval-levels PATH] [--eval-episodes E] [--lr LR]
     vsfl train --method M,M,... --seeds S --out GRID_DIR ...   (a grid: GRID_DIR/<method>/ per method)
-    vsfl eval RUN_DIR|CKPT [--suite S ...] [--levels PATH ...] [--episodes 20] [--greedy] [--out DIR]
+    vsfl eval RUN_DIR|CKPT|SWEEP_DIR [--suite S ...] [--levels PATH ...] [--episodes 20] [--greedy] [--out DIR]
     vsfl finetune --from RUN_DIR|CKPT|scratch --levels SUITE[,SUITE]|PATH --steps N --out DIR
                [--mode multi|single] [--critic-from RUN_DIR] [--preset cpu] [--resume]
-    vsfl plot RUN_DIR [RUN_DIR ...] --out DIR [--label NAME ...]
+    vsfl plot RUN_DIR|SWEEP_DIR [...] --out DIR [--label NAME ...]
     vsfl report RUN_DIR|SWEEP_DIR ... -o report.html [--label NAME ...] [--ground DIR ...] [--title T]
     vsfl tensorboard RUN_DIR [RUN_DIR ...]   (also: --tensorboard on train and finetune)
 
@@ -40,7 +40,7 @@ def _console():
     return Console(stderr=True)
 
 
-def _suites_option(value: str | None) -> list[str] | None:
+def suites_option(value: str | None) -> list[str] | None:
     """"a,b" -> [a, b]; "none" -> []; None -> None (every present suite)."""
     if value is None:
         return None
@@ -119,23 +119,21 @@ def _run_request(out: Path, resume: bool, given: dict, console):
         return train_run.resolve_spec(
             given["method"], preset=given["preset"] or "cpu", steps=given["steps"], seeds=1 if seeds is None else seeds,
             pool=given["pool"], lr=given["lr"], eval_every=given["eval_every"],
-            eval_suites=_suites_option(given["eval_suites"]), eval_levels=given["eval_levels"],
+            eval_suites=suites_option(given["eval_suites"]), eval_levels=given["eval_levels"],
             eval_episodes=given["eval_episodes"], lane_mode=given["lanes"] or "vmap", curriculum=given["curriculum"])
 
     restart = False
     fresh = None
     if not resume and (out / train_run.RUN_FILE).is_file():
         # The same command run again (after a kill): continue the run when its run.json matches.
-        train_run.load_run(out)  # a training run's folder at all
         fresh = resolve()
-        changed = train_run.differences(out, fresh[0])
-        if changed:
-            shown = "; ".join(changed[:3]) + ("; ..." if len(changed) > 3 else "")
-            raise UserError(f"{out} holds another run ({shown}): continue that run with "
-                            f"`vsfl train --out {shlex.quote(str(out))} --resume`, or give another --out")
-        from vsfl.ppo import checkpoint
-
-        if checkpoint.iterations(out):
+        try:
+            mode = train_run.continuation(out, fresh[0], note=lambda m: console.print(
+                f"note: {m}", soft_wrap=True, highlight=False, markup=False))
+        except train_run.OtherRun as exc:
+            raise UserError(f"{exc}: continue that run with `vsfl train --out {shlex.quote(str(out))} --resume`, "
+                            "or give another --out") from None
+        if mode == "resume":
             resume = True
             console.print(f"{out} holds this run (its run.json matches the command): resuming it",
                           soft_wrap=True, highlight=False, markup=False)
@@ -205,7 +203,7 @@ def _grid_requests(out: Path, resume: bool, given: dict, console):
 
 
 def evaluate(
-    path: Annotated[Path, typer.Argument(metavar="RUN_DIR|CKPT", help="A run folder (its latest checkpoint) or one checkpoint folder.")],
+    path: Annotated[Path, typer.Argument(metavar="RUN_DIR|CKPT|SWEEP_DIR", help="A run folder (its latest checkpoint), one checkpoint folder or a sweep folder (each run's latest).")],
     suite: Annotated[list[str] | None, typer.Option("--suite", help="Test suite (repeatable) [default: all present but "
                                                                     "the on-request iphyre, unless --levels].")] = None,
     levels: Annotated[list[str] | None, typer.Option(help="Test levels: a folder of level files, a pool or suite file (repeatable).")] = None,
@@ -222,9 +220,13 @@ def evaluate(
     for every seed of the run; with --cvar, its success on fresh generated levels and the mean
     over the worst alpha of them."""
     from vsfl.experiments import evaluate as ev
+    from vsfl.experiments.sweep import is_sweep
     from vsfl.experiments.testsets import evaluation_sets
     from vsfl.ppo import checkpoint
 
+    if is_sweep(path):
+        _evaluate_sweep(path, suite, levels, episodes, greedy, out, seed, cvar, cvar_levels, cvar_generator, alpha)
+        return
     root, iteration = checkpoint.locate(path)
     checkpoint.load_config(root / str(iteration))  # a damaged checkpoint fails here, before any work
     if out is not None and out.exists() and not out.is_dir():
@@ -259,6 +261,53 @@ def evaluate(
 
     Console().print(ev.result_table(result))
     console.print("wrote " + ", ".join(str(p) for p in written))
+
+
+def _evaluate_sweep(path: Path, suite, levels, episodes: int, greedy: bool, out: Path | None, seed: int, cvar: bool,
+                    cvar_levels: int, cvar_generator: str, alpha) -> None:
+    """`vsfl eval SWEEP_DIR`: every run of the sweep (its latest checkpoint), written to
+    OUT/METHOD/seed-S/ (OUT: --out, else SWEEP_DIR/eval), and per method the seeds together
+    (`merge_results`) in OUT/METHOD/, one table each; with --cvar, each run's CVaR."""
+    from rich.console import Console
+
+    from vsfl.experiments import evaluate as ev
+    from vsfl.experiments.sweep import sweep_runs
+    from vsfl.experiments.testsets import evaluation_sets
+    from vsfl.ppo import checkpoint
+
+    target = out if out is not None else path / "eval"
+    if target.exists() and not target.is_dir():
+        raise UserError(f"--out {target} is a file; a folder for the sweep's evaluations is expected there")
+    located = []
+    for method, run_seed, folder in sweep_runs(path):
+        try:
+            root, iteration = checkpoint.locate(folder)
+        except UserError:
+            raise UserError(f"sweep {path}: {method}/seed-{run_seed} has no checkpoint yet (rerun its `vsfl sweep` "
+                            "command)") from None
+        checkpoint.load_config(root / str(iteration))  # a damaged checkpoint fails here, before any work
+        located.append((method, run_seed, root, iteration))
+    if cvar:
+        for method, run_seed, root, iteration in located:
+            _evaluate_cvar(root, iteration, target / method / f"seed-{run_seed}", episodes, seed, cvar_levels,
+                           cvar_generator, alpha)
+        return
+    sets, notes = evaluation_sets(suite if suite else (None if not levels else []), levels)
+    console = _console()
+    for note in notes:
+        console.print(f"note: {note}")
+    by_method: dict[str, list[dict]] = {}
+    written = []
+    for method, run_seed, root, iteration in located:
+        result = ev.evaluate_checkpoint(root / str(iteration), sets, episodes=episodes, greedy=greedy, seed=seed,
+                                        notes=notes)
+        written += ev.write_result(target / method / f"seed-{run_seed}", result)
+        by_method.setdefault(method, []).append(result)
+    for method, results in by_method.items():
+        merged = ev.merge_results(results)
+        written += ev.write_result(target / method, merged)
+        Console().print(ev.result_table(merged))
+    console.print(f"wrote {len(written)} files in {target} (per run: METHOD/seed-S/; per method: METHOD/)")
 
 
 def _evaluate_cvar(root: Path, iteration: int, out: Path | None, episodes: int, seed: int, levels: int,
@@ -318,7 +367,7 @@ def finetune(
 
 
 def plot(
-    runs: Annotated[list[Path], typer.Argument(metavar="RUN_DIR...", help="Training and fine-tuning run folders (a grid folder: its runs).")],
+    runs: Annotated[list[Path], typer.Argument(metavar="RUN_DIR...", help="Training and fine-tuning run folders (a grid folder: its runs), and sweep folders (one run per method).")],
     out: Annotated[Path | None, typer.Option("--out", "-o", help="Folder for the PNGs and summary.md.")] = None,
     label: Annotated[list[str] | None, typer.Option(help="Legend label per run, in order (repeatable).")] = None,
 ) -> None:

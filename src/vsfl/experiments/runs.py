@@ -34,6 +34,7 @@ from vsfl.experiments.loop import (
     progress_of,
     read_run_file,
     run_grid,
+    write_run_file,
 )
 from vsfl.experiments.tensorboard import following
 from vsfl.experiments.testsets import LevelSet, write_levels
@@ -149,7 +150,8 @@ def start_or_resume_all(runs: Sequence[RunParts], *, label: str = "train", progr
             logs.append(tb_log)
             if not run.resume:
                 run.run_dir.mkdir(parents=True, exist_ok=True)
-                (run.run_dir / RUN_FILE).write_text(json.dumps(run.record, indent=1) + "\n")
+                # first (atomically): a folder killed before its first checkpoint restarts
+                write_run_file(run.run_dir / RUN_FILE, run.record)
                 for name, levels in (run.level_files or {}).items():
                     write_levels(run.run_dir / name, levels)
             hook = run.hook
