@@ -14,6 +14,8 @@ A run folder holds
   `charts/score_steps` the steps spent only on scoring levels, apart);
 * `eval.jsonl`: zero-shot evaluations, one line per evaluation and seed (`eval/<set>/success`,
   `eval/<set>/levels`, with the seed's train and score steps);
+* `buffer.jsonl`, `buffer_levels.jsonl` (methods with a level buffer): what the curriculum's
+  buffer held at each evaluation, per seed (`vsfl.experiments.buffer_log`);
 * `checkpoints/<iteration>/` (`vsfl.ppo.checkpoint`, the two latest).
 
 `--steps N` is N training agent-steps per seed for every method (`PPOConfig.total_timesteps`,
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -34,9 +37,10 @@ from vsfl.curriculum.registry import METHODS, POOL_METHODS, make_curriculum
 from vsfl.errors import UserError
 from vsfl.experiments import evaluate as ev
 from vsfl.experiments import headroom
-from vsfl.experiments.loop import RUN_FILE, Program, check_run_folder
+from vsfl.experiments.buffer_log import NO_BUFFER_METHODS, BufferLog
+from vsfl.experiments.loop import RUN_FILE, Program, check_run_folder, read_run_file
 from vsfl.experiments.presets import budget_config, get_preset, with_options
-from vsfl.experiments.runs import EvalHook, load_spec, start_or_resume
+from vsfl.experiments.runs import EvalHook, RunParts, load_spec, start_or_resume_all
 from vsfl.experiments.testsets import (
     LevelSet,
     default_pool_path,
@@ -44,6 +48,7 @@ from vsfl.experiments.testsets import (
     load_level_set,
     read_levels,
 )
+from vsfl.ppo import checkpoint
 from vsfl.ppo.config import PPOConfig
 from vsfl.ppo.train import TrainState, make_train, seed_keys
 
@@ -147,9 +152,11 @@ class ZeroShotEvalHook(EvalHook):
     (`vsfl.experiments.headroom`)."""
 
     def __init__(self, run_dir: Path, networks, env_params, sets: list[LevelSet], lanes: list[dict], episodes: int,
-                 every: int, greedy: bool = False, console=None, seed: int = 0):
-        super().__init__(run_dir, ev.Evaluator(networks, env_params, sets, episodes=episodes, greedy=greedy), lanes,
-                         every, console, seed)
+                 every: int, greedy: bool = False, console=None, seed: int = 0, evaluator: ev.Evaluator | None = None,
+                 buffer_log: BufferLog | None = None):
+        if evaluator is None:
+            evaluator = ev.Evaluator(networks, env_params, sets, episodes=episodes, greedy=greedy)
+        super().__init__(run_dir, evaluator, lanes, every, console, seed, buffer_log)
         self.headroom, self.headroom_notes = headroom.summaries(sets)
 
     def summary(self, iteration: int, success: dict, progress: dict[str, list[int]]) -> str:
@@ -167,6 +174,47 @@ def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume
     folder that holds the same run's files but no checkpoint yet (killed before its first
     one). With no suite and no level set to evaluate on (`eval_suites == []`, no
     `eval_levels`) the run does no zero-shot evaluation."""
+    return train_all([RunRequest(spec, pool, Path(run_dir), resume, restart)], progress=progress,
+                     stop_after_chunks=stop_after_chunks, console=console, tensorboard=tensorboard)[0]
+
+
+@dataclasses.dataclass
+class RunRequest:
+    """One run of `train_all`: its spec, pool, folder and whether it resumes or restarts."""
+
+    spec: TrainSpec
+    pool: LevelSet | None
+    run_dir: Path
+    resume: bool = False
+    restart: bool = False
+
+
+def train_all(runs: list[RunRequest], *, progress: bool = True, stop_after_chunks: int | None = None, console=None,
+              tensorboard: bool = False) -> list[tuple[TrainState, bool]]:
+    """Several training runs (`train` of each), their chunks in one jitted program
+    (`vsfl.experiments.grid`); runs with the same PPO config and evaluation settings share
+    one zero-shot evaluator (compiled once). The checkpoint cadence is the shortest of their
+    presets'. Returns (final state, finished) per run, in order."""
+    parts, evaluators = [], {}
+    for run in runs:
+        s = run.spec
+        key = json.dumps([s.ppo.to_dict(), s.eval_suites, s.eval_levels, s.eval_episodes, s.eval_greedy])
+        part = run_parts(s, run.pool, run.run_dir, resume=run.resume, console=console, restart=run.restart,
+                         evaluator=evaluators.get(key))
+        if part.hook is not None:
+            evaluators.setdefault(key, part.hook.evaluator)
+        parts.append(part)
+    every = min(get_preset(run.spec.preset).checkpoint_every_s for run in runs)
+    return start_or_resume_all(parts, progress=progress, stop_after_chunks=stop_after_chunks, console=console,
+                               tensorboard=tensorboard, checkpoint_every_s=every)
+
+
+def run_parts(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume: bool = False, console=None,
+              restart: bool = False, evaluator: ev.Evaluator | None = None) -> RunParts:
+    """The training run `spec` in `run_dir` as `runs.start_or_resume_all` runs it: its program,
+    evaluation hook, run.json record, checkpoint info, pool snapshot and notes. `evaluator`: the
+    zero-shot evaluator to share (a grid's runs evaluate on the same sets with the same
+    networks; None: a new one)."""
     check_run_folder(Path(run_dir))  # before the test sets load
     no_evaluation = spec.eval_suites == [] and not spec.eval_levels
     sets, notes = ([], []) if no_evaluation else evaluation_sets(spec.eval_suites, spec.eval_levels)
@@ -177,15 +225,21 @@ def train(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume
     program = make_program(spec, pool)
     hook = None if no_evaluation else ZeroShotEvalHook(run_dir, program.networks, spec.ppo.env_params(), sets,
                                                        program.lanes, spec.eval_episodes, spec.eval_every,
-                                                       spec.eval_greedy, console)
+                                                       spec.eval_greedy, console, evaluator=evaluator,
+                                                       buffer_log=buffer_log_of(spec, run_dir, program.lanes))
     notes = notes + (pool.notes if pool is not None else []) + ([] if hook is None else hook.headroom_notes)
     if no_evaluation:
         notes.append("--eval-suites none and no --eval-levels: no zero-shot evaluation during this run")
-    return start_or_resume(run_dir, program, hook, record=info, run_info=_run_info(spec), resume=resume,
-                           level_files=None if pool is None else {POOL_SNAPSHOT: pool}, notes=notes,
-                           progress=progress, stop_after_chunks=stop_after_chunks, console=console,
-                           tensorboard=tensorboard, restart=restart,
-                           checkpoint_every_s=get_preset(spec.preset).checkpoint_every_s)
+    return RunParts(run_dir=Path(run_dir), program=program, hook=hook, record=info, run_info=_run_info(spec),
+                    resume=resume, level_files=None if pool is None else {POOL_SNAPSHOT: pool}, notes=notes,
+                    restart=restart)
+
+
+def buffer_log_of(spec: TrainSpec, run_dir: str | Path, lanes: list[dict]) -> BufferLog | None:
+    """The record of the curriculum's buffer for `spec` (None for DR and V-Uniform, which keep none)."""
+    if spec.method in NO_BUFFER_METHODS:
+        return None
+    return BufferLog(run_dir, lanes, getattr(spec.curriculum, "score_function", "score"))
 
 
 def _run_info(spec: TrainSpec) -> dict:
@@ -230,3 +284,51 @@ def differences(run_dir: str | Path, spec: TrainSpec) -> list[str]:
         else:
             found.append(f"{key}: {a!r} -> {b!r}")
     return found
+
+
+def _say(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+class OtherRun(UserError):
+    """The run folder `run_dir` holds a training run other than the one asked for; `changes`
+    lists how it differs ("field: stored -> given", `differences`)."""
+
+    def __init__(self, run_dir: str | Path, changes: list[str]):
+        self.run_dir, self.changes = Path(run_dir), list(changes)
+        shown = "; ".join(self.changes[:3]) + ("; ..." if len(self.changes) > 3 else "")
+        super().__init__(f"{run_dir} holds another run ({shown})")
+
+
+def continuation(run_dir: str | Path, spec: TrainSpec, note=None) -> str:
+    """How the training run `spec` goes on in `run_dir` (what the same `vsfl train` command
+    run again, and a `vsfl sweep` task, do):
+
+    * "fresh": no run.json there (a new or empty folder: `train` starts the run);
+    * "resume": run.json records this run and a checkpoint's save finished (`train` with
+      `resume=True` continues from the newest intact one; a finished run returns at once);
+    * "restart": run.json records this run but no checkpoint's save finished (killed before
+      its first checkpoint, or during it): `train` with `restart=True` starts it again. A
+      checkpoint cut by the kill (orbax committed, no manifest) is first moved to
+      checkpoints-damaged/, with one line to `note`.
+
+    Raises `OtherRun` when run.json records another run, `UserError` when it is not a training
+    run's record. Reads run.json only (not the pool snapshot, which a kill may have cut off)."""
+    run_dir = Path(run_dir)
+    path = run_dir / RUN_FILE
+    if not path.is_file():
+        return "fresh"
+    kind = read_run_file(path).get("kind")
+    if kind != "train":
+        raise UserError(f"{run_dir} is a {kind} run, not a training run")
+    changes = differences(run_dir, spec)
+    if changes:
+        raise OtherRun(run_dir, changes)
+    steps = checkpoint.iterations(run_dir)
+    if any(checkpoint.save_finished(checkpoint.checkpoint_root(run_dir) / str(s)) for s in steps):
+        return "resume"
+    for step in steps:
+        aside = checkpoint.set_aside(run_dir, step)
+        (note or _say)(f"checkpoint step {step} of {run_dir} was cut off while being saved (no manifest); "
+                        f"kept in {aside}")
+    return "restart"
