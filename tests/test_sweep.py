@@ -42,6 +42,7 @@ from vsfl.experiments import train_run
 from vsfl.experiments.evaluate import merge_results
 from vsfl.experiments.loop import run_finished
 from vsfl.experiments.plots import make_plots, read_runs
+from vsfl.experiments.presets import get_preset
 from vsfl.game.level import Level
 from vsfl.ppo import checkpoint
 
@@ -351,15 +352,18 @@ def lines_of(path: Path) -> list[dict]:
 
 
 def assert_whole(folder: Path, method: str, seed: int) -> None:
-    """A finished run of one seed: every iteration's metric line once, the evaluations at 0 and
-    every 2 iterations once, the last checkpoint intact and at the last iteration."""
+    """A finished run of one seed: the metric line of every iteration it trained once, the
+    evaluations at 0 and every 2 iterations once, its last checkpoint intact."""
     info = json.loads((folder / "run.json").read_text())
     assert info["method"] == method and info["seeds"] == [seed], info
     assert run_finished(folder), folder
     last = checkpoint.latest_iteration(folder)
     assert checkpoint.verify(checkpoint.checkpoint_root(folder) / str(last)) == "verified"
     metrics = lines_of(folder / "metrics.jsonl")
-    assert [(m["iteration"], m["seed"]) for m in metrics] == [(i, seed) for i in range(1, last + 1)], folder
+    # the lane stops at the iteration that spends its budget, maybe inside the last chunk (PLR⊥)
+    trained = len(metrics)
+    assert last - get_preset("tiny").ppo_config().iterations_per_chunk < trained <= last, (folder, trained, last)
+    assert [(m["iteration"], m["seed"]) for m in metrics] == [(i, seed) for i in range(1, trained + 1)], folder
     evals = lines_of(folder / "eval.jsonl")
     assert [e["iteration"] for e in evals] == list(range(0, last + 1, 2)), folder
 
