@@ -2,7 +2,7 @@
 and `vsfl finetune` on a damaged checkpoint are one line on stderr naming the file, exit 2; a
 legacy checkpoint (no manifest) still evaluates; the same `vsfl train` command run again resumes
 from the newest intact checkpoint (saying which one was damaged) or starts again when no
-checkpoint was written, and refuses another command with the one to use; `--eval-suites none`
+checkpoint was written (or the only one was cut off mid-save), and refuses another command with the one to use; `--eval-suites none`
 alone trains without evaluation; float options refuse NaN, infinities and out-of-range values.
 
 Training runs use the tiny preset with XLA's cheapest optimisation level and a persistent
@@ -207,7 +207,12 @@ def test_the_same_command_again_resumes_from_the_newest_intact_checkpoint(env, s
     for file in ("run.json", "metrics.jsonl", "eval.jsonl"):
         shutil.copy(out / file, unstarted / file)
     (unstarted / "metrics.jsonl").write_text("")
-    resumed, restarted = run_all(env, [train_command(fallback), train_command(unstarted, "--stop-after-chunks", 1)])
+    cut = tmp_path / "cut"  # killed while saving its first checkpoint: orbax committed it, no manifest yet
+    shutil.copytree(unstarted, cut)
+    shutil.copytree(out / "checkpoints" / "2", cut / "checkpoints" / "2")
+    (cut / "checkpoints" / "2" / checkpoint.MANIFEST).unlink()
+    resumed, restarted, cut_again = run_all(env, [train_command(fallback), train_command(unstarted, "--stop-after-chunks", 1),
+                                                  train_command(cut, "--stop-after-chunks", 1)])
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     assert f"checkpoint step 4 is damaged ({name}: checksum mismatch (SHA-256)); resuming from step 2" in resumed.stderr
     assert "resuming it" in resumed.stderr and "finished" in resumed.stderr
@@ -220,6 +225,11 @@ def test_the_same_command_again_resumes_from_the_newest_intact_checkpoint(env, s
     assert restarted.returncode == 0, restarted.stderr[-3000:]
     assert "no checkpoint yet: starting it again" in restarted.stderr
     assert checkpoint.iterations(unstarted) == [2]
+    assert cut_again.returncode == 0, cut_again.stderr[-3000:]
+    assert "checkpoint step 2 of" in cut_again.stderr and "was cut off while being saved" in cut_again.stderr
+    assert "no checkpoint yet: starting it again" in cut_again.stderr
+    assert checkpoint.verify(cut / "checkpoints" / "2") == "verified"
+    assert (cut / checkpoint.DAMAGED_DIR / "2" / "config").is_dir()  # kept, not deleted
 
 
 def test_another_command_on_a_run_folder_is_refused_with_the_command_to_use(env, stopped_run, tmp_path):
