@@ -89,8 +89,9 @@ def start_or_resume(run_dir: str | Path, program: Program, hook: EvalHook | None
                     console=None, tensorboard: bool = False, restart: bool = False,
                     checkpoint_every_s: float = 0.0) -> tuple[TrainState, bool]:
     """Run `program` in `run_dir` afresh or (`resume`) from its latest checkpoint, with `hook`
-    as the evaluation (None: none; its buffer files are truncated on resume like eval.jsonl) and `--tensorboard` event files when asked; returns
-    (final state with a lane axis, finished).
+    as the evaluation (None: none; its buffer files are truncated on resume like eval.jsonl)
+    and `--tensorboard` event files when asked; returns (final state with a lane axis,
+    finished).
 
     A fresh run refuses a folder that holds a checkpoint, or any file unless `restart` (the same
     run killed before its first checkpoint), then writes `record` to run.json and each LevelSet
