@@ -14,8 +14,9 @@ def run(env, *args, timeout=600) -> subprocess.CompletedProcess:
                           check=False, capture_output=True, text=True, env=env, timeout=timeout)
 
 
-def run_all(env, commands: list[list], parallel: int = 2) -> list[subprocess.CompletedProcess]:
-    """Run commands `parallel` at a time; results in order."""
+def run_all(env, commands: list[list], parallel: int = 2, timeout: float = 900) -> list[subprocess.CompletedProcess]:
+    """Run commands `parallel` at a time, each for at most `timeout` seconds (then every one
+    still running is killed and `subprocess.TimeoutExpired` raised); results in order."""
     results: list[subprocess.CompletedProcess | None] = [None] * len(commands)
     pending = list(enumerate(commands))
     running: list[tuple[int, subprocess.Popen]] = []
@@ -25,6 +26,12 @@ def run_all(env, commands: list[list], parallel: int = 2) -> list[subprocess.Com
             running.append((i, subprocess.Popen([*VSFL, *map(str, args)], stdout=subprocess.PIPE,
                                                 stderr=subprocess.PIPE, text=True, env=env)))
         i, process = running.pop(0)
-        out, err = process.communicate(timeout=900)
+        try:
+            out, err = process.communicate(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            for _, other in [(i, process), *running]:
+                other.kill()
+                other.communicate()
+            raise
         results[i] = subprocess.CompletedProcess(process.args, process.returncode, out, err)
     return results  # type: ignore[return-value]

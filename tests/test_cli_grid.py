@@ -55,7 +55,7 @@ def runs(env, tmp_path_factory):
     commands = [train_args(",".join(METHODS), root / "grid", folder),
                 train_args(",".join(METHODS), root / "split", folder, "--stop-after-chunks", 1),
                 *(train_args(m, root / "alone" / m, folder) for m in METHODS)]
-    results = run_all(env, commands)
+    results = run_all(env, commands, timeout=2400)  # the grid compiles three methods' chunks at once
     for args, result in zip(commands, results, strict=True):
         assert result.returncode == 0, f"{args}: {result.stderr[-3000:]}"
     return root, folder, results
@@ -91,7 +91,7 @@ def test_each_run_of_the_grid_equals_the_method_run_alone(runs):
 def test_the_same_grid_command_again_resumes_every_run_to_the_uninterrupted_grid(env, runs, tmp_path):
     root, folder, results = runs
     assert results[1].stderr.count("stopped (resume with --resume)") == len(METHODS)
-    again = run(env, *train_args(",".join(METHODS), root / "split", folder))
+    again = run(env, *train_args(",".join(METHODS), root / "split", folder), timeout=2400)
     assert again.returncode == 0, again.stderr
     assert again.stderr.count("holds this run (its run.json matches the command): resuming it") == len(METHODS)
     for method in METHODS:
