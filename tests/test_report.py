@@ -204,3 +204,20 @@ def test_bad_input_is_one_line_and_exit_2_and_an_older_report_stays(tmp_path):
     result = cli("report", run, "-o", out, "--ground", empty)
     assert result.code == 2 and "not a `vsfl ground` output folder" in result.stderr
     assert out.read_text() == "older report"
+
+
+@pytest.mark.slow
+def test_a_ground_folder_adds_its_histograms_and_comparison_table(tmp_path):
+    ground = tmp_path / "ground"
+    result = cli("ground", "random:3", "handmade", "--out", ground, "--rollouts", "5")
+    assert result.code == 0, result.stderr
+    run = _hand_made_run(tmp_path / "dr")
+    out = R.write_report([run], tmp_path / "report.html", ground=[ground])
+    parsed = assert_self_contained(out.read_text())
+    alts = [attrs.get("alt", "") for tag, attrs in parsed.tags if tag == "img"]
+    assert alts[:2] == [R.FIGURES["zero_shot_curves.png"], R.FIGURES["zero_shot_box.png"]]
+    assert alts[2] == R.GROUND_FIGURES["histogram.png"] and len(alts) == 5  # all pools, then one per pool
+    summary = json.loads((ground / "summary.json").read_text())
+    body = " ".join(parsed.text)
+    for row in summary["comparison"]:
+        assert row["pool"] in body and f"{100 * row['random_mean_success']:.1f}%" in body

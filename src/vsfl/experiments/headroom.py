@@ -439,8 +439,10 @@ def compute(level_set: LevelSet, *, rollouts: int = DEFAULT_ROLLOUTS, seed: int 
             directory: Path | None = None, progress: ProgressFactory = _noop_progress,
             log: Callable[[str], None] = lambda line: None) -> dict[str, Any]:
     """Compute the set's headroom and write ``<name>.headroom.json`` (in `directory`, default
-    the suites folder) after the random-policy part and after every level, so that a killed run
-    resumes: a rerun with the same levels and settings keeps what the file already holds."""
+    the suites folder) after the random-policy part on the batched simulator, after each level's
+    random rollouts on pymunk (`LevelSet.pymunk`) and after every level's entry, so that a
+    killed run resumes: a rerun with the same levels and settings keeps what the file already
+    holds."""
     from vsfl import __version__
     from vsfl.grounding.sample_complexity import random_policy_success
 
@@ -462,11 +464,12 @@ def compute(level_set: LevelSet, *, rollouts: int = DEFAULT_ROLLOUTS, seed: int 
         random_part = {"successes": [done[n]["random_successes"] for n in level_set.names],
                        "first_success": [-1] * level_set.size}
     if random_part is None:
-        sc = random_policy_success(level_set.levels, rollouts=rollouts, seed=seed, pymunk_fallback=bool(on_pymunk),
+        # The batched simulator's levels at once; the pymunk ones (skipped here) one by one below.
+        sc = random_policy_success(level_set.levels, rollouts=rollouts, seed=seed,
                                    progress=progress(f"{level_set.name}: random-policy rollouts",
                                                      level_set.size * rollouts, "episodes"))
         random_part = {"successes": [int(v) for v in sc.successes], "first_success": [int(v) for v in sc.first_success],
-                       "seconds": round(sc.seconds, 2)}
+                       "seconds": round(sc.seconds, 2), "pymunk_pending": sorted(on_pymunk)}
     data: dict[str, Any] = {
         "format": FORMAT,
         "suite": level_set.name,
@@ -478,8 +481,23 @@ def compute(level_set: LevelSet, *, rollouts: int = DEFAULT_ROLLOUTS, seed: int 
         "left_out": list(level_set.notes),
         "summary": None,
         "random_part": random_part,
-        "levels": [],
+        "levels": [done[n] for n in level_set.names if n in done],  # kept until the loop below replaces them
     }
+    _write(path, data)
+    pending = list(random_part.get("pymunk_pending") or [])
+    if pending:
+        from vsfl.grounding.sample_complexity import pymunk_outcomes
+
+        rollout_done = progress(f"{level_set.name}: random-policy rollouts on pymunk", len(pending) * rollouts,
+                                "episodes")
+        for i in list(pending):
+            solved = pymunk_outcomes(level_set.levels[i], i, rollouts, seed, rollout_done)
+            random_part["successes"][i] = int(solved.sum())
+            random_part["first_success"][i] = int(np.argmax(solved)) if solved.any() else -1
+            pending.remove(i)
+            random_part["pymunk_pending"] = list(pending)
+            _write(path, data)  # a killed run resumes after the last finished level
+    data["levels"] = []
     advance = progress(f"{level_set.name}: plan search (<= {max_clicks} clicks)", level_set.size, "levels")
     for i, (name, level) in enumerate(zip(level_set.names, level_set.levels)):
         entry = done.get(name)

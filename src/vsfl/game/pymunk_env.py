@@ -25,7 +25,8 @@ def wrapper_observation(object_rows: np.ndarray, action_points) -> np.ndarray:
 
 
 class PymunkEnv:
-    """reset() -> (obs, info); step(action) -> (obs, reward, terminated, truncated, info)."""
+    """reset() -> (obs, info); step(action) -> (obs, reward, terminated, truncated, info);
+    decide(action) -> the same without obs."""
 
     def __init__(self, level: Level, frame_skip: int = C.FRAME_SKIP, action_repeat: int = C.ACTION_REPEAT,
                  fps: int = C.PHYSICS_FPS, time_limit_s: float = C.TIME_LIMIT_S, reward_scale: float = C.REWARD_SCALE):
@@ -44,6 +45,13 @@ class PymunkEnv:
         return self.observe(), {}
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict]:
+        reward, terminated, truncated, info = self.decide(action)
+        return self.observe(), reward, terminated, truncated, info
+
+    def decide(self, action: int) -> tuple[float, bool, bool, dict]:
+        """`step` without the observation (reward, terminated, truncated, info): for callers that
+        do not read it (the random policy's rollouts), since building it costs as much as the
+        physics."""
         if not 0 <= int(action) < C.NUM_ACTIONS:
             raise ValueError(f"action {action} is outside Discrete({C.NUM_ACTIONS})")
         game = self.game
@@ -65,4 +73,4 @@ class PymunkEnv:
         raw = (C.STEP_PENALTY_PER_SECOND * self.frame_skip / self.fps * env_steps
                + C.ELIMINATION_REWARD * eliminated + C.SUCCESS_REWARD * terminated)
         info = {"solved": solved, "time_s": game.frame / self.fps, "eliminations": eliminated}
-        return self.observe(), float(np.float32(raw * self.reward_scale)), terminated, truncated, info
+        return float(np.float32(raw * self.reward_scale)), terminated, truncated, info

@@ -191,7 +191,7 @@ def pymunk_outcomes(
     for r in range(rollouts):
         env.reset()
         for d in range(max_decisions):
-            _, _, terminated, truncated, _ = env.step(int(actions[r, d]))
+            _, terminated, truncated, _ = env.decide(int(actions[r, d]))
             if terminated or truncated:
                 break
         solved[r] = terminated
