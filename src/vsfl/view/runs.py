@@ -9,7 +9,7 @@
 * `RunFolder.buffer`: buffer.jsonl (`vsfl.experiments.buffer_log`): what the curriculum's buffer
   held at each evaluation, per lane, sorted by score;
 * `sweep_runs`: the run folders of a sweep folder: those listed by its sweep.json, else every
-  folder below it (two levels deep) holding a run.json.
+  run folder beneath it (`vsfl.experiments.report.find_runs`, as `vsfl report` reads them).
 
 Files are re-read when they change (size and modification time), so a page follows a run that
 is still training.
@@ -230,32 +230,19 @@ def _matrix(lanes_rows: list[list[list[float] | None]], size: int) -> list[list[
 
 
 def sweep_runs(path: Path) -> tuple[list[Path], dict[str, Any]]:
-    """The run folders of sweep folder `path` and its sweep.json (or {}). Raises `UserError`
-    when it lists or holds none."""
-    listed: list[Path] = []
-    meta: dict[str, Any] = {}
-    sweep_file = path / SWEEP_FILE
-    if sweep_file.is_file():
+    """The run folders of sweep folder `path` (`vsfl.experiments.report.find_runs`: those its
+    sweep.json lists, else every run folder beneath it) and its sweep.json (or {}). Raises
+    `UserError` when it lists or holds none."""
+    from vsfl.experiments.report import find_runs
+
+    try:
+        runs = find_runs([path])
+    except UserError as exc:
+        raise UserError(f"{path}: not a pool, suite, run or sweep folder ({exc})") from None
+    meta: Any = {}
+    if (path / SWEEP_FILE).is_file():
         try:
-            meta = json.loads(sweep_file.read_text())
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise UserError(f"{sweep_file}: not readable JSON ({type(exc).__name__})") from None
-        entries = meta.get("runs", []) if isinstance(meta, Mapping) else meta if isinstance(meta, list) else []
-        for entry in entries:
-            where = entry if isinstance(entry, str) else next(
-                (entry.get(k) for k in ("path", "run_dir", "dir", "out") if isinstance(entry, Mapping)
-                 and isinstance(entry.get(k), str)), None)
-            if where is None:
-                continue
-            run = Path(where) if Path(where).is_absolute() else path / where
-            if not is_run_folder(run) and is_run_folder(Path(where)):
-                run = Path(where)
-            if is_run_folder(run):
-                listed.append(run)
-        if not isinstance(meta, Mapping):
-            meta = {"runs": meta}
-    if not listed:
-        listed = sorted({p.parent for p in list(path.glob(f"*/{RUN_FILE}")) + list(path.glob(f"*/*/{RUN_FILE}"))})
-    if not listed:
-        raise UserError(f"{path}: not a pool, suite, run or sweep folder (no {RUN_FILE} in it or in folders below it)")
-    return listed, dict(meta)
+            meta = json.loads((path / SWEEP_FILE).read_text())
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+            meta = {}
+    return runs, dict(meta) if isinstance(meta, Mapping) else {"runs": meta}
