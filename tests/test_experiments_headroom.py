@@ -174,7 +174,7 @@ def test_the_plan_simulator_plays_the_training_env():
 
 @pytest.mark.parametrize("name", [info.name for info in S.list_suites() if info.present])
 def test_every_shipped_suite_has_a_current_headroom_file(name):
-    found, why = H.lookup(load_level_set(name))
+    found, why = H.lookup(load_level_set(name, allow_pymunk=True))  # iphyre: its pymunk games too
     assert found is not None, why or f"no {name}.headroom.json: run `vsfl headroom {name}`"
     data = found.data
     assert data["random_policy"]["rollouts"] == 500 and data["search"]["max_clicks"] >= 2
