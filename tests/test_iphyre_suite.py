@@ -170,8 +170,10 @@ def test_split_summaries_by_hand():
     assert parts["a"]["headroom"] is None  # no headroom file holds these three levels
 
 
-def test_vsfl_eval_suite_iphyre_prints_each_split_next_to_the_random_policy(tmp_path):
+def test_vsfl_eval_suite_iphyre_prints_each_split_next_to_the_random_policy(tmp_path, monkeypatch):
     from vsfl.experiments import headroom as H
+
+    monkeypatch.setenv("COLUMNS", "200")  # one table row per line: the rows are parsed below
 
     _, _, keys, runner = _lanes()
     state = TrainState(runner=runner, curriculum_state=None, key=keys)
