@@ -17,14 +17,14 @@ from vsfl.game.level_arrays import from_level
 from vsfl.physics import jax_sim
 from vsfl.physics import native as physics_native
 from vsfl.ppo import native as network_native
-from vsfl.ppo import networks
+from vsfl.ppo import network_kernel, networks
 from vsfl.ppo.config import PPOConfig
 
 
 @pytest.fixture
 def no_kernel_env(monkeypatch):
     monkeypatch.delenv(jax_sim.KERNEL_ENV, raising=False)
-    monkeypatch.delenv(networks.KERNEL_ENV, raising=False)
+    monkeypatch.delenv(network_kernel.KERNEL_ENV, raising=False)
     return monkeypatch
 
 
@@ -45,11 +45,11 @@ def test_on_a_gpu_backend_auto_means_the_xla_kernels_and_no_custom_call_is_trace
     no_kernel_env.setattr(jax, "default_backend", lambda: "gpu")
     assert jax_sim.resolve_kernel("auto") == "xla"
     assert not jax_sim.native_kernel_usable()
-    assert networks.resolve_kernel("auto", network_native.WIDTHS) == "xla"
+    assert network_kernel.choose_kernel("auto", PPOConfig()) is network_kernel.XLA
     no_kernel_env.setenv(jax_sim.KERNEL_ENV, "auto")
-    no_kernel_env.setenv(networks.KERNEL_ENV, "auto")
+    no_kernel_env.setenv(network_kernel.KERNEL_ENV, "auto")
     assert jax_sim.resolve_kernel() == "xla"
-    assert networks.resolve_kernel("auto", network_native.WIDTHS) == "xla"
+    assert network_kernel.choose_kernel("auto", PPOConfig()) is network_kernel.XLA
     physics_targets, network_targets = traced_targets()
     assert physics_targets == set() and network_targets == set()
 
@@ -57,7 +57,7 @@ def test_on_a_gpu_backend_auto_means_the_xla_kernels_and_no_custom_call_is_trace
 def test_the_native_kernels_asked_for_on_a_gpu_backend_are_a_one_line_error(no_kernel_env):
     no_kernel_env.setattr(jax, "default_backend", lambda: "gpu")
     for resolve in (lambda: jax_sim.resolve_kernel("native"),
-                    lambda: networks.resolve_kernel("native", network_native.WIDTHS)):
+                    lambda: network_kernel.choose_kernel("native", PPOConfig())):
         with pytest.raises(UserError) as caught:
             resolve()
         message = str(caught.value)
@@ -72,7 +72,8 @@ def test_on_the_cpu_the_same_calls_pick_the_native_kernels_where_they_build(no_k
     physics = "native" if physics_native.available() else "xla"
     network = "native" if network_native.available() else "xla"
     assert jax_sim.resolve_kernel("auto") == physics
-    assert networks.resolve_kernel("auto", network_native.WIDTHS) == network
+    chosen = network_kernel.choose_kernel("auto", PPOConfig())
+    assert isinstance(chosen, network_kernel.NativeKernel if network == "native" else network_kernel.XlaKernel)
     physics_targets, network_targets = traced_targets()
     assert bool(physics_targets) == (physics == "native")
     assert bool(network_targets) == (network == "native")

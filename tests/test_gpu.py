@@ -30,12 +30,13 @@ def test_the_native_cpu_kernels_are_off_and_the_xla_kernels_run(monkeypatch):
 
     from vsfl.physics import jax_sim
     from vsfl.ppo import native as network_native
-    from vsfl.ppo import networks
+    from vsfl.ppo import network_kernel
+    from vsfl.ppo.config import PPOConfig
 
     monkeypatch.delenv(jax_sim.KERNEL_ENV, raising=False)
-    monkeypatch.delenv(networks.KERNEL_ENV, raising=False)
+    monkeypatch.delenv(network_kernel.KERNEL_ENV, raising=False)
     assert jax_sim.resolve_kernel("auto") == "xla"
-    assert networks.resolve_kernel("auto", network_native.WIDTHS) == "xla"
+    assert network_kernel.choose_kernel("auto", PPOConfig()) is network_kernel.XLA
     assert traced_targets() == (set(), set())
 
 

@@ -337,6 +337,27 @@ class RayCluster:
         assert len(pids) == 1, children(node.pid)
         return pids[0]
 
+    def lose(self, node: subprocess.Popen) -> None:
+        """The node's machine is lost: SIGKILL its raylet and, at the same instant, every process
+        under the raylet (the task's worker among them). Killing the raylet alone leaves its worker
+        running for a moment, long enough on a loaded machine to finish a tiny run and hand its
+        result straight to the driver (Ray returns results worker to owner), so no retry happens."""
+        raylet = self.raylet(node)
+        doomed, frontier = [raylet], [raylet]
+        while frontier:
+            frontier = [pid for parent in frontier for pid, _ in children(parent)]
+            doomed += frontier
+        for pid in doomed:
+            try:
+                os.kill(pid, signal.SIGSTOP)  # frozen first, so none finishes while the others die
+            except ProcessLookupError:
+                pass
+        for pid in doomed:
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+
     def shutdown(self) -> None:
         for node in self.nodes:
             try:
@@ -440,7 +461,7 @@ def test_cluster_sweep_survives_a_lost_node(env, levels, local_sweep, ray_root, 
             assert driver.poll() is None, driver.communicate()
             assert time.monotonic() < deadline, "no run got part-way"
             time.sleep(0.05)
-        os.kill(cluster.raylet(first), signal.SIGKILL)
+        cluster.lose(first)
         first.wait(timeout=120)  # `ray start --block` ends once its raylet is gone
         cluster.add_worker()
         _, stderr = driver.communicate(timeout=3600)
