@@ -29,7 +29,6 @@ def test_the_native_cpu_kernels_are_off_and_the_xla_kernels_run(monkeypatch):
     from test_accelerator_kernels import traced_targets
 
     from vsfl.physics import jax_sim
-    from vsfl.ppo import native as network_native
     from vsfl.ppo import network_kernel
     from vsfl.ppo.config import PPOConfig
 
