@@ -46,7 +46,9 @@ COMPILE_FLAGS = (
     # dr-fresh suite against 41.2% with the XLA kernel and with this kernel built for AVX2, and
     # tests/test_cli_checkpoints.py and the headroom tests failed. Until that path is found and
     # fixed, x86-64 builds leave AVX-512 out and run the 8-float AVX2 path (on an AVX2 CPU this
-    # flag changes nothing).
+    # flag changes nothing). The lane layout is not the fault: forced to 16-float vectors with
+    # plain loops instead of the three AVX-512 intrinsics, an AVX2 build gives the right 41.2%
+    # (benchmarks/RESULTS.md, "PLR⊥ at 5 M steps").
     ("-mno-avx512f",) if platform.machine() in ("x86_64", "AMD64") else ()
 )
 BALL_FIELDS = 9
