@@ -23,6 +23,7 @@ def test_table_c1_defaults():
     ({"num_minibatches": 3}, "divisible"),
     ({"num_envs": 0}, "num_envs"),
     ({"total_timesteps": 10}, "less than one iteration"),
+    ({"total_timesteps": 2**31}, "int32 step counters"),
     ({"learning_rate": -1.0}, "learning_rate"),
     ({"activation": "gelu"}, "activation"),
     ({"gamma": 1.5}, "gamma"),

@@ -45,7 +45,7 @@ def measure_lanes(lane_counts: Sequence[int] = (1, 8, 24), method: str = "dr", p
     results = []
     config = None
     for lanes in lane_counts:
-        spec, pool = train_run.resolve_spec(method, preset=preset, steps=10**12, seeds=lanes, eval_suites=[])
+        spec, pool = train_run.resolve_spec(method, preset=preset, steps=2**30, seeds=lanes, eval_suites=[])
         config = spec.ppo
         program = train_run.make_program(spec, pool)
         devices = lane_devices(lanes)

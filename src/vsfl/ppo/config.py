@@ -20,6 +20,10 @@ DEFAULT_LEARNING_RATE = 2.5e-4
 for the sweep on the template that supports it."""
 
 
+MAX_TIMESTEPS = 2**31 - 1
+"""The most agent-steps a run may train per seed: the runner counts its steps in int32."""
+
+
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
     """A training run's settings. Units: steps are policy decisions (one env step = action_repeat
@@ -114,6 +118,9 @@ class PPOConfig:
         if self.total_timesteps < self.batch_size:
             problems.append(f"total_timesteps ({self.total_timesteps}) is less than one iteration "
                             f"({self.batch_size} steps)")
+        if self.total_timesteps > MAX_TIMESTEPS:
+            problems.append(f"total_timesteps ({self.total_timesteps:,}) is more than the int32 step counters hold "
+                            f"({MAX_TIMESTEPS:,})")
         if not 0.0 <= self.gamma <= 1.0 or not 0.0 <= self.gae_lambda <= 1.0:
             problems.append("gamma and gae_lambda must be in [0, 1]")
         if self.learning_rate <= 0:
