@@ -20,6 +20,7 @@ command to use.
 
 from __future__ import annotations
 
+import contextlib
 import shlex
 from pathlib import Path
 from typing import Annotated
@@ -239,22 +240,11 @@ def evaluate(
     console = _console()
     for note in notes:
         console.print(f"note: {note}")
-    slow = [s for s in sets if s.pymunk]
-    for s in slow:
-        notes.append(f"{s.name}: {len(s.pymunk)} of {s.size} levels played on the pymunk reference (the batched "
-                     "simulator refuses them; slow)")
-        console.print(f"note: {notes[-1]}")
-    decisions = ev.pymunk_decisions(sets)
-    if decisions:
-        from vsfl.progress import progress_bar
-
-        with progress_bar(unit="decisions", field=None, console=console) as bar:
-            task = bar.add_task("episodes on pymunk", total=decisions)
-            result = ev.evaluate_checkpoint(root / str(iteration), sets, episodes=episodes, greedy=greedy, seed=seed,
-                                            notes=notes, pymunk_progress=lambda n: bar.advance(task, n))
-    else:
+    notes += _pymunk_notes(sets, console)
+    lanes = ev.checkpoint_lanes(checkpoint.load_config(root / str(iteration))[1])
+    with _pymunk_progress(ev.pymunk_steps(sets, lanes, episodes, greedy), console) as advance:
         result = ev.evaluate_checkpoint(root / str(iteration), sets, episodes=episodes, greedy=greedy, seed=seed,
-                                        notes=notes)
+                                        notes=notes, pymunk_progress=advance)
     target = out if out is not None else root.parent / f"eval-{iteration}"
     written = ev.write_result(target, result)
     from rich.console import Console
@@ -296,18 +286,49 @@ def _evaluate_sweep(path: Path, suite, levels, episodes: int, greedy: bool, out:
     console = _console()
     for note in notes:
         console.print(f"note: {note}")
+    notes += _pymunk_notes(sets, console, runs=len(located))
+    steps = sum(ev.pymunk_steps(sets, ev.checkpoint_lanes(checkpoint.load_config(root / str(iteration))[1]),
+                                episodes, greedy) for _, _, root, iteration in located)
     by_method: dict[str, list[dict]] = {}
     written = []
-    for method, run_seed, root, iteration in located:
-        result = ev.evaluate_checkpoint(root / str(iteration), sets, episodes=episodes, greedy=greedy, seed=seed,
-                                        notes=notes)
-        written += ev.write_result(target / method / f"seed-{run_seed}", result)
-        by_method.setdefault(method, []).append(result)
+    with _pymunk_progress(steps, console) as advance:
+        for method, run_seed, root, iteration in located:
+            result = ev.evaluate_checkpoint(root / str(iteration), sets, episodes=episodes, greedy=greedy, seed=seed,
+                                            notes=notes, pymunk_progress=advance)
+            written += ev.write_result(target / method / f"seed-{run_seed}", result)
+            by_method.setdefault(method, []).append(result)
     for method, results in by_method.items():
         merged = ev.merge_results(results)
         written += ev.write_result(target / method, merged)
         Console().print(ev.result_table(merged))
     console.print(f"wrote {len(written)} files in {target} (per run: METHOD/seed-S/; per method: METHOD/)")
+
+
+def _pymunk_notes(sets, console, runs: int = 1) -> list[str]:
+    """One note per set with levels the batched simulator refuses (how many, and that they are
+    played on pymunk), printed; returned for the result's notes."""
+    notes = []
+    for s in sets:
+        if s.pymunk:
+            notes.append(f"{s.name}: {len(s.pymunk)} of {s.size} levels played on the pymunk reference (dynamic "
+                         "blocks, joints, springs or several balls: the batched simulator cannot run them; one env "
+                         "at a time, slow" + (f"; for each of the {runs} runs" if runs > 1 else "") + ")")
+            console.print(f"note: {notes[-1]}", soft_wrap=True)  # one line, whatever the width
+    return notes
+
+
+@contextlib.contextmanager
+def _pymunk_progress(steps: int, console):
+    """Yields the `pymunk_progress` callback of an evaluation whose pymunk part plays `steps` env
+    decisions: a progress bar with the rate and the ETA (None when `steps` is 0: no bar)."""
+    if not steps:
+        yield None
+        return
+    from vsfl.progress import progress_bar, rate_advance
+
+    with progress_bar(unit="env decisions", field="rate", console=console) as bar:
+        task = bar.add_task("episodes on pymunk", total=steps, rate="")
+        yield rate_advance(bar, task, "decisions")
 
 
 def _evaluate_cvar(root: Path, iteration: int, out: Path | None, episodes: int, seed: int, levels: int,
@@ -395,13 +416,20 @@ def report(
     the model and prompt that made each V- run's pool, stored evaluations, grounding figures."""
     import sys
 
-    from vsfl.experiments.report import write_report
+    from vsfl.experiments.report import skipped_lines, write_report
 
     if out is None:
         raise UserError("-o REPORT.html is required")
     command = "vsfl " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["report"] else None
-    path = write_report(runs, out, label, ground or (), title, command)
-    _console().print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+    skipped: list = []
+    path = write_report(runs, out, label, ground or (), title, command, skipped)
+    console = _console()
+    if skipped:
+        console.print(f"note: {len(skipped)} run(s) have no evaluation yet; the report names them and its figures "
+                      "and tables skip them:", soft_wrap=True)
+        for line in skipped_lines(skipped):
+            console.print(f"  {line}", soft_wrap=True)
+    console.print(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
 
 
 def tensorboard_export(

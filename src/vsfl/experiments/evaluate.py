@@ -76,7 +76,8 @@ class Evaluator:
     The levels of a set that are played on pymunk (`LevelSet.pymunk`, a ``pymunk_fallback``
     suite) go to a `PymunkEvaluator` (same protocol, host-side, slow; its key is
     ``fold_in(key, PYMUNK_KEY)``), the others to the batched env; the rates are put back in
-    the set's level order. `pymunk_progress(n)` is told of the pymunk part's decisions.
+    the set's level order. `pymunk_progress(n)` is told of the pymunk part's env decisions
+    (`PymunkEvaluator`).
     """
 
     PYMUNK_KEY = 0x70796D
@@ -254,7 +255,7 @@ def evaluate_checkpoint(path: str | Path, sets: Sequence[LevelSet], episodes: in
     of the levels played on pymunk and the splits where the set has them, summary, per split
     summary (`split_summaries`), and the set's headroom -- random-policy success and solvable
     share, None when no headroom file matches the set, `vsfl.experiments.headroom`).
-    `pymunk_progress(n)`: told of the decisions played on pymunk (`pymunk_decisions` in all)."""
+    `pymunk_progress(n)`: told of n more env decisions done on pymunk (`pymunk_steps` in all)."""
     from vsfl.experiments import headroom
     from vsfl.ppo import checkpoint
 
@@ -288,12 +289,26 @@ def evaluate_checkpoint(path: str | Path, sets: Sequence[LevelSet], episodes: in
     }
 
 
-def pymunk_decisions(sets: Sequence[LevelSet]) -> int:
-    """Decisions the pymunk part of an evaluation of `sets` reports (`PymunkEvaluator`): the
-    env's decisions per episode, whatever the lanes and episodes (0 without a pymunk level)."""
+def checkpoint_lanes(run_info: dict) -> int:
+    """Lanes of a checkpoint from its run info (`checkpoint.load_config`), without loading it:
+    its "lanes", else "num_seeds", else one."""
+    if "lanes" in run_info:
+        return len(run_info["lanes"])
+    return int(run_info.get("num_seeds") or 1)
+
+
+def pymunk_levels(sets: Sequence[LevelSet]) -> int:
+    """Levels of `sets` played on the pymunk reference."""
+    return sum(len(s.pymunk) for s in sets)
+
+
+def pymunk_steps(sets: Sequence[LevelSet], lanes: int, episodes: int = 20, greedy: bool = False) -> int:
+    """Env decisions the pymunk part of an evaluation of `sets` by a checkpoint with `lanes`
+    lanes reports to `pymunk_progress` in all (`PymunkEvaluator.total_steps`; 0 without a
+    pymunk level)."""
     from vsfl.game.env import EnvParams
 
-    return EnvParams().max_decisions if any(s.pymunk for s in sets) else 0
+    return lanes * pymunk_levels(sets) * (1 if greedy else episodes) * EnvParams().max_decisions
 
 
 def write_result(out_dir: str | Path, result: dict[str, Any]) -> list[Path]:

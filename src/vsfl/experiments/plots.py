@@ -100,15 +100,39 @@ def read_run(path: str | Path) -> RunData:
     return RunData(path=path, info=info, label=_label(info), evals=evals)
 
 
-def read_sweep(path: str | Path) -> list[RunData]:
+def pending_reason(path: str | Path) -> str | None:
+    """Why run folder `path` has nothing to plot yet: "has not started (no run.json)" or "no
+    evaluation yet (eval.jsonl is empty or missing)"; None when it has an eval line."""
+    path = Path(path)
+    if not (path / RUN_FILE).is_file():
+        return f"has not started (no {RUN_FILE})"
+    try:
+        with (path / EVAL_FILE).open() as lines:
+            for line in lines:
+                try:
+                    json.loads(line)
+                    return None
+                except json.JSONDecodeError:
+                    continue  # a line cut by a kill
+    except OSError:
+        pass
+    return f"no evaluation yet ({EVAL_FILE} is empty or missing)"
+
+
+def read_sweep(path: str | Path, skipped: list[tuple[Path, str]] | None = None) -> list[RunData]:
     """A sweep folder (`vsfl sweep`'s sweep.json) as one run per method: the eval lines of its
     seeds' run folders together (each line carries its seed), so that its curves are the mean
-    over seeds, as for a `vsfl train --seeds S` run. Raises `UserError` naming a run of the sweep
-    that has no evaluations yet."""
+    over seeds, as for a `vsfl train --seeds S` run. A run of the sweep that has no evaluation
+    yet (`pending_reason`) raises `UserError` naming it; with `skipped`, it is appended there as
+    (folder, reason) instead and left out (a method none of whose runs has one is left out)."""
     from vsfl.experiments.sweep import sweep_runs
 
     groups: dict[str, list[RunData]] = {}
     for method, _, folder in sweep_runs(path):
+        why = pending_reason(folder)
+        if why is not None and skipped is not None:
+            skipped.append((folder, why))
+            continue
         try:
             groups.setdefault(method, []).append(read_run(folder))
         except UserError as exc:
@@ -121,12 +145,22 @@ def read_sweep(path: str | Path) -> list[RunData]:
     return merged
 
 
-def read_runs(paths: Sequence[str | Path], labels: Sequence[str] | None = None) -> list[RunData]:
+def read_runs(paths: Sequence[str | Path], labels: Sequence[str] | None = None,
+              skipped: list[tuple[Path, str]] | None = None) -> list[RunData]:
     """Every run, labelled (given labels, else method; repeated labels get the folder name). A
-    sweep folder gives one run per method (`read_sweep`); labels then name those, in order."""
+    sweep folder gives one run per method (`read_sweep`); labels then name those, in order.
+    With `skipped`, a run with no evaluation yet is not an error: it is appended there as
+    (folder, `pending_reason`) and left out."""
     from vsfl.experiments.sweep import is_sweep
 
-    runs = [run for p in paths for run in (read_sweep(p) if is_sweep(p) else [read_run(p)])]
+    runs = []
+    for p in paths:
+        if is_sweep(p):
+            runs += read_sweep(p, skipped)
+        elif skipped is not None and (why := pending_reason(p)) is not None:
+            skipped.append((Path(p), why))
+        else:
+            runs.append(read_run(p))
     if labels:
         if len(labels) != len(runs):
             raise UserError(f"{len(labels)} labels for {len(runs)} runs")
@@ -136,8 +170,8 @@ def read_runs(paths: Sequence[str | Path], labels: Sequence[str] | None = None) 
     for run in runs:
         counts[run.kind, run.label] = counts.get((run.kind, run.label), 0) + 1
     for run in runs:
-        if counts[run.kind, run.label] > 1:
-            run.label = f"{run.label} ({run.path.name})"
+        if counts[run.kind, run.label] > 1:  # a sweep's method: the sweep folder's name
+            run.label = f"{run.label} ({(run.path.parent if run.parts else run.path).name})"
     return runs
 
 
@@ -515,7 +549,11 @@ def make_plots(paths: Sequence[str | Path], out_dir: str | Path, labels: Sequenc
     """Every figure the runs allow (see the module docstring) in `out_dir`. Returns the files."""
     if not paths:
         raise UserError("give at least one run folder")
-    runs = read_runs(paths, labels)
+    return write_plots(read_runs(paths, labels), out_dir)
+
+
+def write_plots(runs: list[RunData], out_dir: str | Path) -> list[Path]:
+    """`make_plots` of runs already read (`read_runs`)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []

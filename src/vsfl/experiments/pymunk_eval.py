@@ -43,7 +43,9 @@ def make_env(level: Level, env_params) -> PymunkEnv:
 
 class PymunkEvaluator:
     """Success rates of `levels` on the pymunk reference for every lane of a policy (see the
-    module docstring). `progress(n)`, when given, is told of every n decisions played."""
+    module docstring). `progress(n)`, when given, is told of n more env decisions done: the
+    decisions the envs played, and an episode that ends early counts its unplayed decisions
+    as done when it ends, so that one `play` reports `total_steps(lanes)` in all."""
 
     def __init__(self, networks: Networks, env_params, levels: Sequence[Level], *, episodes: int = 20,
                  greedy: bool = False, progress: Callable[[int], None] | None = None):
@@ -64,6 +66,10 @@ class PymunkEvaluator:
         """(level, episode) pairs per lane."""
         return len(self.levels) * self.episodes
 
+    def total_steps(self, lanes: int) -> int:
+        """Env decisions one `play` of a policy with `lanes` lanes reports to `progress`."""
+        return lanes * self.num_pairs * self.decisions
+
     def play(self, params, key) -> tuple[np.ndarray, np.ndarray]:
         """(solved bool [lanes, levels, episodes], actions int32 [lanes, levels x episodes,
         decisions]: the action each env was given at each decision, -1 after its episode ended)."""
@@ -75,28 +81,27 @@ class PymunkEvaluator:
         active = np.ones((lanes, len(pairs)), bool)
         solved = np.zeros((lanes, len(pairs)), bool)
         actions = np.full((lanes, len(pairs), self.decisions), -1, np.int32)
-        played = 0
         for decision in range(self.decisions):
             if not active.any():
                 break
-            played += 1
             logits = self._logits(params, jnp.asarray(obs))
             if self.greedy:
                 chosen = np.asarray(jnp.argmax(logits, axis=-1))
             else:
                 chosen = np.asarray(jax.random.categorical(jax.random.fold_in(key, decision), logits))
+            done = 0
             for lane, pair in zip(*np.nonzero(active)):
                 action = int(chosen[lane, pair])
                 actions[lane, pair, decision] = action
                 observation, _, terminated, truncated, _ = envs[lane][pair].step(action)
                 obs[lane, pair] = observation
+                done += 1
                 if terminated or truncated:
                     active[lane, pair] = False
                     solved[lane, pair] = terminated
+                    done += self.decisions - decision - 1  # the decisions it will not play
             if self.progress is not None:
-                self.progress(1)
-        if self.progress is not None and played < self.decisions:
-            self.progress(self.decisions - played)  # every episode ended early
+                self.progress(done)
         return solved.reshape(lanes, len(self.levels), self.episodes), actions
 
     def __call__(self, params, key) -> np.ndarray:

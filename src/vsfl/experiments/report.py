@@ -82,6 +82,37 @@ def _sweep_entries(sweep: Path) -> list[Path]:
     return paths
 
 
+def _is_vsfl_sweep(path: Path) -> bool:
+    """Whether `path` holds a `vsfl sweep` manifest (sweep.json of format vsfl-sweep/1)."""
+    from vsfl.experiments.sweep import FORMAT
+
+    if not (path / SWEEP_FILE).is_file():
+        return False
+    try:
+        data = json.loads((path / SWEEP_FILE).read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
+    return isinstance(data, dict) and data.get("format") == FORMAT
+
+
+def report_inputs(paths: Sequence[str | Path]) -> list[Path]:
+    """What `plots.read_runs` reads for `paths`: a `vsfl sweep` folder as itself (one run per
+    method, its seeds together, as `vsfl plot` reads it; its runs without an evaluation are
+    named, not an error), every other path as its run folders (`find_runs`)."""
+    found: list[Path] = []
+    for given in paths:
+        path = Path(given)
+        for item in [path] if _is_vsfl_sweep(path) else find_runs([path]):
+            if item.resolve() not in {f.resolve() for f in found}:
+                found.append(item)
+    return found
+
+
+def folders_of(run: P.RunData) -> list[Path]:
+    """The run folders behind `run`: its seeds' folders for a sweep's method, else its own."""
+    return list(run.parts) or [run.path]
+
+
 def find_runs(paths: Sequence[str | Path]) -> list[Path]:
     """The run folders named by `paths` (see the module docstring), each once, in order. Raises
     `UserError` for a path that is no run folder and no sweep folder, for a sweep entry that is
@@ -215,7 +246,10 @@ def run_budget(run: P.RunData) -> dict[str, Any]:
     reached = [line.get("train_steps") for line in last if P._finite(line.get("train_steps"))]
     scoring = [line.get("score_steps") for line in last if P._finite(line.get("score_steps"))]
     budget = info.get("steps")
-    timing = read_timing(run.path)
+    timings = [read_timing(folder) for folder in folders_of(run)]
+    timing = None if any(t is None for t in timings) else {
+        "total_s": sum(float(t.get("total_s", 0.0)) for t in timings),
+        "seconds": {p: sum(float((t.get("seconds") or {}).get(p, 0.0)) for t in timings) for p in _PHASES}}
     evaluation = info.get("eval") or {}
     sets = evaluation.get("sets") or {}
     if run.kind == "finetune":
@@ -227,7 +261,8 @@ def run_budget(run: P.RunData) -> dict[str, Any]:
     else:
         method = info.get("method")
     return {
-        "label": run.label, "kind": run.kind, "path": str(run.path), "method": method,
+        "label": run.label, "kind": run.kind, "method": method,
+        "path": str(run.path) if not run.parts else f"{run.path.parent} ({len(run.parts)} run folder(s))",
         "preset": info.get("preset"), "lanes": len(last),
         "seeds": info.get("seeds") if isinstance(info.get("seeds"), list) else None,
         "budget_steps": budget, "train_steps": min(reached) if reached else None,
@@ -298,10 +333,10 @@ def headroom_section(runs: list[P.RunData]) -> str:
                     [False, True, True, True, True, True]))
 
 
-def figures_section(runs: list[P.RunData], paths: list[Path], labels: Sequence[str] | None) -> str:
+def figures_section(runs: list[P.RunData]) -> str:
     """`make_plots`' figures and tables, drawn in a temporary folder and embedded."""
     with tempfile.TemporaryDirectory(prefix="vsfl-report-") as tmp:
-        written = {p.name: p for p in P.make_plots(paths, tmp, labels)}
+        written = {p.name: p for p in P.write_plots(runs, tmp)}
         parts = ["<h2>Figures</h2>"]
         drawn = [name for name in FIGURES if name in written]
         parts += [figure(written[name].read_bytes(), FIGURES[name]) for name in drawn]
@@ -358,7 +393,7 @@ def pool_section(runs: list[P.RunData]) -> str:
             continue
         path = Path(str(pool.get("path", "")))
         try:
-            snapshot = read_levels(run.path / POOL_SNAPSHOT)
+            snapshot = read_levels(folders_of(run)[0] / POOL_SNAPSHOT)
             hashes = {level.stable_hash() for level in snapshot.levels}
         except UserError as exc:
             snapshot, hashes = None, set()
@@ -423,13 +458,18 @@ def stored_evaluations_section(runs: list[P.RunData]) -> str:
 
     parts = []
     for run in runs:
-        for path in sorted(run.path.glob("eval-*/eval.json")):
+        folders = folders_of(run)
+        found = [path for folder in folders for path in sorted(folder.glob("eval-*/eval.json"))]
+        if run.parts and (run.path.parent / "eval" / run.path.name / "eval.json").is_file():
+            found.append(run.path.parent / "eval" / run.path.name / "eval.json")  # `vsfl eval SWEEP`: seeds merged
+        for path in found:
+            where = path.parent.name if not run.parts else str(path.parent.relative_to(run.path.parent))
             try:
                 result = json.loads(path.read_text())
-                parts.append(f"<h3>{_e(run.label)}: {_e(path.parent.name)}</h3>" + _eval_result_html(result))
+                parts.append(f"<h3>{_e(run.label)}: {_e(where)}</h3>" + _eval_result_html(result))
             except (OSError, ValueError, KeyError, TypeError) as exc:
-                parts.append(f"<h3>{_e(run.label)}: {_e(path.parent.name)}</h3><p>unreadable: {_e(exc)}</p>")
-        for path in sorted(run.path.glob("cvar-*/cvar.json")):
+                parts.append(f"<h3>{_e(run.label)}: {_e(where)}</h3><p>unreadable: {_e(exc)}</p>")
+        for path in [path for folder in folders for path in sorted(folder.glob("cvar-*/cvar.json"))]:
             try:
                 result = json.loads(path.read_text())
                 body = markdown_html("\n".join(cvar_lines(result)))
@@ -442,6 +482,25 @@ def stored_evaluations_section(runs: list[P.RunData]) -> str:
     if not parts:
         return ""
     return "<h2>Stored evaluations</h2>" + "\n".join(parts)
+
+
+def skipped_lines(skipped: Sequence[tuple[Path, str]]) -> list[str]:
+    """One line per run left out of the report for want of an evaluation (`plots.pending_reason`)."""
+    return [f"{folder}: {why}" for folder, why in skipped]
+
+
+def skipped_section(skipped: Sequence[tuple[Path, str]], any_run: bool) -> str:
+    """The runs given (or in a sweep given) that have no evaluation yet, and why the figures and
+    tables skip them; "" when there are none."""
+    if not skipped:
+        return ""
+    items = "".join(f"<li><code>{_e(folder)}</code>: {_e(why)}</li>" for folder, why in skipped)
+    rest = ("" if any_run else " No run given has an evaluation yet: there is nothing to draw; write the report "
+            "again when they have one.")
+    return (f"<h2>Runs without an evaluation</h2><p>{len(skipped)} run(s) have no evaluation yet (a run evaluates "
+            "before its first iteration, every <code>--eval-every</code> iterations and at the end; one that has not "
+            "started has none): every figure and table below is drawn from evaluations, so they skip these runs, "
+            f"and a sweep's method is the mean over its seeds that have one.{rest}</p><ul>{items}</ul>")
 
 
 def ground_section(folders: Sequence[str | Path]) -> str:
@@ -491,12 +550,14 @@ code { background: #f2f2f2; padding: 0 0.2em; }
 
 
 def render_report(paths: Sequence[str | Path], labels: Sequence[str] | None = None,
-                  ground: Sequence[str | Path] = (), title: str | None = None, command: str | None = None) -> str:
-    """The report's HTML (see the module docstring)."""
+                  ground: Sequence[str | Path] = (), title: str | None = None, command: str | None = None,
+                  skipped: list[tuple[Path, str]] | None = None) -> str:
+    """The report's HTML (see the module docstring). The runs left out for want of an
+    evaluation are named in it and, with `skipped`, appended there as (folder, reason)."""
     from vsfl import __version__
 
-    run_paths = find_runs(paths)
-    runs = P.read_runs(run_paths, labels)
+    skipped = [] if skipped is None else skipped
+    runs = P.read_runs(report_inputs(paths), labels, skipped=skipped)
     when = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     title = title or f"vsfl report: {len(runs)} run(s)"
     head = (f"<h1>{_e(title)}</h1><p>Made {_e(when)} by vsfl {_e(__version__)}"
@@ -504,21 +565,25 @@ def render_report(paths: Sequence[str | Path], labels: Sequence[str] | None = No
             "<p>Every success rate stands next to its set's floor, the uniform random policy's success "
             f"(\u201c{P.RANDOM_LABEL}\u201d), and the share of its levels known solvable "
             f"(\u201c{P.SOLVABLE_LABEL}\u201d: the reachable success is at least this).</p>")
-    body = [head, budget_section(runs), figures_section(runs, run_paths, labels), headroom_section(runs),
-            pool_section(runs), stored_evaluations_section(runs), ground_section(ground)]
+    body = [head, skipped_section(skipped, bool(runs))]
+    if runs:
+        body += [budget_section(runs), figures_section(runs), headroom_section(runs), pool_section(runs),
+                 stored_evaluations_section(runs)]
+    body.append(ground_section(ground))
     return ("<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">"
             f"<title>{_e(title)}</title><style>{STYLE}</style></head><body>\n"
             + "\n".join(part for part in body if part) + "\n</body></html>\n")
 
 
 def write_report(paths: Sequence[str | Path], out_file: str | Path, labels: Sequence[str] | None = None,
-                 ground: Sequence[str | Path] = (), title: str | None = None, command: str | None = None) -> Path:
+                 ground: Sequence[str | Path] = (), title: str | None = None, command: str | None = None,
+                 skipped: list[tuple[Path, str]] | None = None) -> Path:
     """Write the report to `out_file` (atomically: a temporary file renamed over it, so a failed
-    report leaves an older one whole). Returns the path."""
+    report leaves an older one whole). Returns the path; `skipped` as for `render_report`."""
     out = Path(out_file)
     if out.is_dir():
         raise UserError(f"-o {out} is a folder; give the report's file name, e.g. {out / 'report.html'}")
-    text = render_report(paths, labels, ground, title, command)
+    text = render_report(paths, labels, ground, title, command, skipped)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
     tmp.write_text(text, encoding="utf-8")
