@@ -82,7 +82,7 @@ def _sweep_entries(sweep: Path) -> list[Path]:
     return paths
 
 
-def _is_vsfl_sweep(path: Path) -> bool:
+def is_vsfl_sweep(path: Path) -> bool:
     """Whether `path` holds a `vsfl sweep` manifest (sweep.json of format vsfl-sweep/1)."""
     from vsfl.experiments.sweep import FORMAT
 
@@ -102,7 +102,7 @@ def report_inputs(paths: Sequence[str | Path]) -> list[Path]:
     found: list[Path] = []
     for given in paths:
         path = Path(given)
-        for item in [path] if _is_vsfl_sweep(path) else find_runs([path]):
+        for item in [path] if is_vsfl_sweep(path) else find_runs([path]):
             if item.resolve() not in {f.resolve() for f in found}:
                 found.append(item)
     return found

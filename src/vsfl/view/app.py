@@ -29,7 +29,8 @@ Endpoints (GET; JSON unless said; errors are ``{"error": "..."}`` with status 40
     /api/run/R/metric?name=M                     one training curve per lane
     /api/run/R/evaluations                       zero-shot success per set over training; heat maps
     /api/run/R/buffer                            what the curriculum's buffer held at each evaluation
-    /api/sweep/W                                 the runs of a sweep with their last success per set
+    /api/sweep/W                                 the runs of a sweep with their last success per set,
+                                                 and those of its sweep.json that had not started
 """
 
 from __future__ import annotations
@@ -123,11 +124,11 @@ class App:
         if path.is_dir():
             if is_run_folder(path):
                 return self._add_run(path)
-            runs, meta = sweep_runs(path)
+            runs, meta, not_started = sweep_runs(path)
             with self._lock:
                 wid = self._next_id("w", self.sweeps)
                 self.sweeps[wid] = {"id": wid, "name": path.name or str(path), "path": str(path), "meta": meta,
-                                    "runs": [self._add_run(run) for run in runs]}
+                                    "runs": [self._add_run(run) for run in runs], "not_started": not_started}
             return wid
         if path.suffix in (".json", ".jsonl") or "/" in spec or "\\" in spec:
             raise UserError(f"{spec}: no such file or folder")
@@ -449,16 +450,18 @@ class App:
 
 
 def _suite_levels(name: str) -> list | None:
-    """The (name, level) pairs of suite `name` that the JAX backend runs, as a run's test set
-    holds them (`testsets.level_set` leaves the others out), read without building JAX arrays;
-    None when `name` is no present suite."""
+    """The (name, level) pairs of suite `name` as a run's test set holds them, read without
+    building JAX arrays: those the JAX backend runs (`testsets.level_set` leaves the others out),
+    or every level of a suite that plays the others on pymunk (``pymunk_fallback``: iphyre, an
+    evaluation set keeps them); None when `name` is no present suite."""
     from vsfl.game.level import fast_backend_refusal
-    from vsfl.generators.suites import load_suite, suite_path
+    from vsfl.generators.suites import load_suite, pymunk_fallback, read_suite, suite_path
 
     if "/" in name or not suite_path(name).is_file():
         return None
     try:
-        return [(n, lv) for n, lv in load_suite(name) if fast_backend_refusal(lv) is None]
+        keep_all = pymunk_fallback(read_suite(name))
+        return [(n, lv) for n, lv in load_suite(name) if keep_all or fast_backend_refusal(lv) is None]
     except UserError:
         return None
 

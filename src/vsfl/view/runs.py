@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -83,6 +84,9 @@ class RunFolder:
 
     @property
     def name(self) -> str:
+        """The folder's name; a `vsfl sweep` run's ("seed-S") with its method's: "dr/seed-0"."""
+        if re.fullmatch(r"seed-\d+", self.path.name) and self.path.parent.name:
+            return f"{self.path.parent.name}/{self.path.name}"
         return self.path.name
 
     @property
@@ -229,14 +233,23 @@ def _matrix(lanes_rows: list[list[list[float] | None]], size: int) -> list[list[
     return out
 
 
-def sweep_runs(path: Path) -> tuple[list[Path], dict[str, Any]]:
+def sweep_runs(path: Path) -> tuple[list[Path], dict[str, Any], list[str]]:
     """The run folders of sweep folder `path` (`vsfl.experiments.report.find_runs`: those its
-    sweep.json lists, else every run folder beneath it) and its sweep.json (or {}). Raises
-    `UserError` when it lists or holds none."""
-    from vsfl.experiments.report import find_runs
+    sweep.json lists, else every run folder beneath it), its sweep.json (or {}), and the runs a
+    `vsfl sweep` manifest lists that have not started (no run.json yet; left out of the first
+    list). Raises `UserError` when it lists or holds none."""
+    from vsfl.experiments.report import find_runs, is_vsfl_sweep
+    from vsfl.experiments.sweep import sweep_runs as manifest_runs
 
+    not_started: list[str] = []
     try:
-        runs = find_runs([path])
+        if is_vsfl_sweep(path):
+            runs = []
+            for method, seed, folder in manifest_runs(path):
+                (runs if (folder / RUN_FILE).is_file() else not_started).append(
+                    folder if (folder / RUN_FILE).is_file() else f"{method}/seed-{seed}")
+        else:
+            runs = find_runs([path])
     except UserError as exc:
         raise UserError(f"{path}: not a pool, suite, run or sweep folder ({exc})") from None
     meta: Any = {}
@@ -245,4 +258,4 @@ def sweep_runs(path: Path) -> tuple[list[Path], dict[str, Any]]:
             meta = json.loads((path / SWEEP_FILE).read_text())
         except (OSError, UnicodeDecodeError, json.JSONDecodeError):
             meta = {}
-    return runs, dict(meta) if isinstance(meta, Mapping) else {"runs": meta}
+    return runs, dict(meta) if isinstance(meta, Mapping) else {"runs": meta}, not_started

@@ -615,7 +615,9 @@ async function sweepPage(wid) {
       h("td", {}, r.preset || ""), h("td", { class: "num" }, (r.seeds || []).length), h("td", { class: "num" }, num(r.steps)),
       h("td", { class: "num" }, r.evaluations), sets.map((x) => h("td", { class: "num" }, pct(r.final_success[x]))))));
   setPage(sweep.name, [[sweep.name, null]], h("h1", {}, sweep.name, h("span", { class: "muted" }, ` (sweep, ${sweep.runs.length} runs)`)),
-    h("p", { class: "muted" }, sweep.path), h("p", {}, "last zero-shot success per set, mean over lanes:"), table);
+    h("p", { class: "muted" }, sweep.path), h("p", {}, "last zero-shot success per set, mean over lanes:"), table,
+    sweep.not_started.length ? h("p", { id: "sweep-not-started" }, `not started when vsfl view began (no run.json; ` +
+      `restart vsfl view to see them): ${sweep.not_started.join(", ")}`) : null);
 }
 
 // ------------------------------------------------------------------------------ router
