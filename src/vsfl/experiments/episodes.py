@@ -7,8 +7,10 @@ actions sampled from the policy or its argmax), keeping the action chosen at eve
     episode.actions, episode.solved                # the first episode's actions, one per 0.4 s decision
 
 `vsfl.game.replay.action_replay` turns the actions into frames on the pymunk reference. The
-jitted play is compiled once per player and mode (greedy or not); a level outside the JAX
-backend (several balls, dynamic blocks, joints, springs) is a `UserError`.
+jitted play is compiled once per player and mode (greedy or not). A level outside the JAX
+backend (several balls, dynamic blocks, joints, springs: 28 of the iphyre games) is played on
+the pymunk reference instead, as the zero-shot evaluation plays it there
+(`vsfl.experiments.pymunk_eval.PymunkEvaluator`, one episode; `Episode.backend` says which).
 """
 
 from __future__ import annotations
@@ -28,7 +30,7 @@ from vsfl.game.level_arrays import UnsupportedLevel, stack
 @dataclasses.dataclass(frozen=True)
 class Episode:
     """actions: the Discrete(7) action of each decision of the first episode, up to the one
-    that ended it; solved: whether the training env's episode was solved; greedy, seed, lane:
+    that ended it; solved: whether the episode was solved (on `backend`); greedy, seed, lane:
     how it was played."""
 
     actions: list[int]
@@ -36,6 +38,8 @@ class Episode:
     greedy: bool
     seed: int
     lane: int
+    backend: str = "jax"
+    """"jax" (the training env) or "pymunk" (a level the batched simulator cannot run)."""
 
 
 class PolicyPlayer:
@@ -67,8 +71,8 @@ class PolicyPlayer:
             raise UserError(f"lane {lane} does not exist: the checkpoint holds lanes 0..{len(self.lanes) - 1}")
         try:
             levels = stack([level])
-        except UnsupportedLevel as exc:
-            raise UserError(f"the policy plays on the jax backend, which cannot run this level: {exc}") from None
+        except UnsupportedLevel:
+            return self._play_pymunk(level, lane, greedy, seed)
         params = jax.tree.map(lambda x: x[lane], self.params)
         trajectory, _ = self._play(greedy)(params, jax.random.PRNGKey(seed), levels)
         done = np.asarray(trajectory.done)[:, 0]
@@ -76,3 +80,15 @@ class PolicyPlayer:
         actions = [int(a) for a in np.asarray(trajectory.actions)[: end + 1, 0]]
         solved = bool(np.asarray(trajectory.solved)[end, 0])
         return Episode(actions=actions, solved=solved, greedy=greedy, seed=seed, lane=lane)
+
+    def _play_pymunk(self, level: Level, lane: int, greedy: bool, seed: int) -> Episode:
+        """The first episode on the pymunk reference (`PymunkEvaluator.play`, one lane, one
+        episode, key `seed`)."""
+        from vsfl.experiments.pymunk_eval import PymunkEvaluator
+
+        params = jax.tree.map(lambda x: x[lane:lane + 1], self.params)
+        evaluator = PymunkEvaluator(self.networks, self.env_params, [level], episodes=1, greedy=greedy)
+        solved, actions = evaluator.play(params, jax.random.PRNGKey(seed))
+        played = [int(a) for a in actions[0, 0] if a >= 0]
+        return Episode(actions=played, solved=bool(solved[0, 0, 0]), greedy=greedy, seed=seed, lane=lane,
+                       backend="pymunk")

@@ -3,8 +3,9 @@ the pymunk reference (`vsfl.game.replay`), kept for the page to fetch frame by f
 (`vsfl.game.render.render_frame`) and as a GIF download (`render_rollout_gif`).
 
 A policy episode is played on the training env as the zero-shot evaluation plays it
-(`vsfl.experiments.episodes.PolicyPlayer`); its actions are then replayed on pymunk, which
-draws every physics frame. The two backends agree on the outcome of every plan in
+(`vsfl.experiments.episodes.PolicyPlayer`; a level the batched simulator cannot run, on the
+pymunk reference, as the evaluation plays it there); its actions are then replayed on pymunk,
+which draws every physics frame. The two backends agree on the outcome of every plan in
 `vsfl bench parity`; where they do not agree on an episode, the replay says so
 (`jax_solved` != `solved`).
 
@@ -121,9 +122,15 @@ class ReplayStore:
         replay = action_replay(level, episode.actions)
         meta = {"mode": "policy", **label, "iteration": player.iteration, "lane": lane,
                 "lane_label": player.lanes[lane], "greedy": greedy, "seed": seed, "actions": episode.actions,
-                "jax_solved": episode.solved}
+                "backend": episode.backend, "played_solved": episode.solved}
+        if episode.backend == "jax":
+            meta["jax_solved"] = episode.solved
+        else:
+            meta["note"] = ("the batched simulator cannot run this level: the policy played it on the pymunk "
+                            "reference, as the zero-shot evaluation does")
         if episode.solved != replay.solved:
-            meta["note"] = (f"the training env's episode was {'solved' if episode.solved else 'not solved'}, its "
+            played_on = "training env's" if episode.backend == "jax" else "pymunk"
+            meta["note"] = (f"the {played_on} episode was {'solved' if episode.solved else 'not solved'}, its "
                             f"actions replayed on pymunk {'solve' if replay.solved else 'do not solve'} the level")
         return self._keep(level, replay, meta)
 
