@@ -5,7 +5,9 @@
   every figure those runs allow (an <img> each) and the tables, the random-policy and solvable
   values of the sets' headroom files, the budget (steps, seeds, wall time) and the model and
   prompt that made the V-SFL run's pool;
-- run folders found in sweep folders (a sweep.json, or run folders beneath);
+- run folders found in sweep folders (a sweep.json, or run folders beneath); a `vsfl sweep`
+  folder is one run per method (its seeds together), and its runs that have no evaluation yet
+  (not started, or before their first) are named in the report and on stderr, not an error;
 - the markdown tables of `vsfl plot` become HTML tables cell for cell;
 - bad input (not a run folder, a sweep entry that is not one, -o a folder) is one line, exit 2,
   and an older report is left whole.
@@ -142,15 +144,15 @@ def test_the_plot_tables_become_html_tables_cell_for_cell():
     assert numeric[:3] == [None, None, "num"]
 
 
-def _hand_made_run(folder: Path, pool: Path | None = None) -> Path:
+def _hand_made_run(folder: Path, pool: Path | None = None, seeds=(0, 1)) -> Path:
     """A training run folder with two evaluations of the handmade suite (whose headroom file is
-    shipped), and a pool record when `pool` is given."""
+    shipped) by each of `seeds`, and a pool record when `pool` is given."""
     handmade = load_level_set("handmade")
     lines = [{"iteration": i, "seed": s, "train_steps": 512 * i, "score_steps": 0,
               "eval/handmade/success": 0.1 * i + 0.05 * s, "eval/handmade/levels": [0.1 * i + 0.05 * s] * 15}
-             for i in (0, 1) for s in (0, 1)]
+             for i in (0, 1) for s in seeds]
     folder.mkdir(parents=True)
-    info = {"kind": "train", "method": "v-sfl" if pool else "dr", "preset": "tiny", "seeds": [0, 1], "steps": 512,
+    info = {"kind": "train", "method": "v-sfl" if pool else "dr", "preset": "tiny", "seeds": list(seeds), "steps": 512,
             "eval": {"sets": {"handmade": 15}, "hashes": {"handmade": handmade.content_hash()}, "episodes": 2}}
     if pool is not None:
         from vsfl.experiments.testsets import level_set, write_levels
@@ -180,6 +182,40 @@ def test_a_report_of_hand_made_runs_shows_budget_headroom_and_the_pool_model(tmp
     assert "some-model" in body and "http://127.0.0.1:1/v1" in body and "prompt of variant shift" in body
     assert "2.0 min" in body and "4 seed lane(s), 2,048 training steps, 4.0 min" in body
     assert "1 of the 1 pool levels" in body
+
+
+def test_a_sweep_is_one_run_per_method_and_its_runs_without_an_evaluation_are_named(tmp_path):
+    from vsfl.experiments import sweep as sw
+
+    sweep = tmp_path / "sweep"
+    runs = [sw.SweepRun("dr", 0), sw.SweepRun("dr", 1), sw.SweepRun("dr", 2), sw.SweepRun("sfl", 0)]
+    sw.write_manifest(sweep, sw.SweepSettings(preset="tiny"), runs)
+    for run in runs[:3]:
+        _hand_made_run(run.folder(sweep), seeds=(2 * run.seed, 2 * run.seed + 1))
+    (runs[2].folder(sweep) / "eval.jsonl").write_text("")  # started, no evaluation yet; sfl/seed-0: not started
+    out = tmp_path / "report.html"
+    result = cli("report", sweep, "-o", out)
+    assert result.code == 0, result.stderr
+    body = " ".join(assert_self_contained(out.read_text()).text)
+    waiting = {runs[2].folder(sweep): "no evaluation yet (eval.jsonl is empty or missing)",
+               runs[3].folder(sweep): "has not started (no run.json)"}
+    assert "2 run(s) have no evaluation yet" in body and "so they skip these runs" in body
+    for folder, why in waiting.items():
+        assert f"{folder} : {why}" in body  # <code>folder</code>: why
+        assert f"{folder}: {why}" in result.stderr
+    # dr is one run: its two evaluated seeds together (4 lanes of the hand-made runs), labelled "dr"
+    merged = P.read_runs([sweep], skipped=[])
+    assert [r.label for r in merged] == ["dr"] and len(merged[0].parts) == 2
+    final = P.final_summary(merged[0], "handmade")
+    assert final["lanes"] == 4 and f"{100 * final['mean']:.1f} ± {100 * final['se']:.1f}" in body
+    assert "dr (seed-" not in body and "4.0 min" in body  # the two runs' wall times added up
+    # nothing evaluated at all: the report says so, draws nothing, and still names the runs
+    for run in runs[:2]:
+        (run.folder(sweep) / "eval.jsonl").write_text("")
+    R.write_report([sweep], out)
+    parsed = assert_self_contained(out.read_text())
+    assert parsed.count("img") == 0 and "4 run(s) have no evaluation yet" in " ".join(parsed.text)
+    assert "there is nothing to draw" in " ".join(parsed.text)
 
 
 def test_bad_input_is_one_line_and_exit_2_and_an_older_report_stays(tmp_path):
