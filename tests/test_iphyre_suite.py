@@ -9,7 +9,10 @@ where it runs them and on the pymunk reference elsewhere.
   on neither; the greedy policy's success per game is the same from both evaluators;
 - a pymunk-only game runs, and each episode's outcome is what its actions give on a fresh env;
 - the mixed evaluator puts each level's rate back in place; per-split summaries by hand;
-- `vsfl eval --suite iphyre` prints a row per split next to the random policy.
+- `vsfl eval --suite iphyre` prints a row per split next to the random policy, a note on the
+  games played on pymunk and a progress bar of their env decisions (rate, ETA), also for a sweep;
+- a policy episode on a pymunk-only game (`vsfl view`'s replay) is played on pymunk, as the
+  evaluation plays it.
 """
 
 from __future__ import annotations
@@ -136,8 +139,12 @@ def test_a_pymunk_only_game_runs_and_its_outcomes_are_its_actions_outcomes(iphyr
     picked = [iphyre.splits.index("multi_ball"), next(i for i in iphyre.pymunk if iphyre.levels[i].joints)]
     levels = [iphyre.levels[i] for i in picked]
     assert all(fast_backend_refusal(level) for level in levels)
-    evaluator = PymunkEvaluator(networks, ENV_PARAMS, levels, episodes=3)
+    told: list[int] = []
+    evaluator = PymunkEvaluator(networks, ENV_PARAMS, levels, episodes=3, progress=told.append)
     solved, actions = evaluator.play(params, jax.random.PRNGKey(1))
+    # the progress bar's count: every env decision, an episode that ended early counting the rest as done
+    assert sum(told) == evaluator.total_steps(2) == 2 * 6 * ENV_PARAMS.max_decisions
+    assert told[0] == 12 and len(told) == max((actions >= 0).sum(axis=2).max(), 1)
     assert solved.shape == (2, 2, 3) and actions.shape == (2, 6, ENV_PARAMS.max_decisions)
     assert (actions[:, :, 0] >= 0).all() and ((actions >= -1) & (actions < 7)).all()
     for lane in range(2):
@@ -196,3 +203,61 @@ def test_vsfl_eval_suite_iphyre_prints_each_split_next_to_the_random_policy(tmp_
         rates = np.array(stored["sets"]["iphyre"]["success"])[:, splits == split]
         assert part["per_lane"] == pytest.approx(rates.mean(axis=1).tolist())
     assert "28 of 40 levels played on the pymunk reference" in result.stderr
+    assert "episodes on pymunk" in result.stderr and "decisions/s" in result.stderr  # the bar, with its rate
+    steps = ev.pymunk_steps([load_level_set("iphyre", allow_pymunk=True)], lanes=2, greedy=True)
+    assert steps == 2 * 28 * ENV_PARAMS.max_decisions and f"{steps}/{steps}" in result.stderr
+
+
+def test_vsfl_eval_of_a_sweep_on_iphyre_notes_the_pymunk_games_and_shows_one_bar(tmp_path, monkeypatch):
+    from vsfl.experiments import sweep as sw
+
+    monkeypatch.setenv("COLUMNS", "200")
+    sweep = tmp_path / "sweep"
+    runs = [sw.SweepRun("dr", 0), sw.SweepRun("sfl", 0)]
+    sw.write_manifest(sweep, sw.SweepSettings(preset="tiny"), runs)
+    for run in runs:
+        _, _, keys, runner = _lanes((run.seed + 3,))
+        state = TrainState(runner=runner, curriculum_state=None, key=keys)
+        checkpoint.save_checkpoint(run.folder(sweep), 1, state, CONFIG, {"method": run.method, "seeds": [run.seed],
+                                                                        "num_seeds": 1, "lanes": [{"seed": run.seed}]})
+    result = cli("eval", sweep, "--suite", "iphyre", "--greedy")
+    assert result.code == 0, result.stderr
+    notes = [line for line in result.stderr.splitlines() if line.startswith("note: iphyre:")]
+    assert len(notes) == 1 and "28 of 40 levels played on the pymunk reference" in notes[0]
+    assert "for each of the 2 runs" in notes[0]
+    steps = 2 * ev.pymunk_steps([load_level_set("iphyre", allow_pymunk=True)], lanes=1, greedy=True)
+    assert result.stderr.count("episodes on pymunk") == 1 and f"{steps}/{steps}" in result.stderr
+    assert "decisions/s" in result.stderr
+    rows = [line.split("│")[1].strip() for line in result.stdout.splitlines() if line.startswith("│ iphyre")]
+    assert rows == (["iphyre"] + [f"iphyre / {s}" for s in SPLITS]) * 2  # a table per method
+    for run in runs:
+        stored = json.loads((sweep / "eval" / run.method / "eval.json").read_text())
+        assert len(stored["sets"]["iphyre"]["levels"]) == 40 and any("pymunk" in n for n in stored["notes"])
+
+
+def test_a_policy_episode_on_a_pymunk_game_is_played_on_pymunk_as_the_evaluation_plays_it(iphyre, tmp_path):
+    from vsfl.experiments.episodes import PolicyPlayer
+
+    networks, params, keys, runner = _lanes()
+    state = TrainState(runner=runner, curriculum_state=None, key=keys)
+    checkpoint.save_checkpoint(tmp_path / "run", 1, state, CONFIG,
+                               {"method": "dr", "seeds": [7, 8], "num_seeds": 2, "lanes": [{"seed": 7}, {"seed": 8}]})
+    player = PolicyPlayer(tmp_path / "run")
+    level = iphyre.levels[iphyre.splits.index("multi_ball")]
+    assert fast_backend_refusal(level)
+    for greedy in (True, False):
+        episode = player.play(level, lane=1, greedy=greedy, seed=5)
+        lane = jax.tree.map(lambda x: x[1:2], params)
+        solved, actions = PymunkEvaluator(networks, player.env_params, [level], episodes=1,
+                                          greedy=greedy).play(lane, jax.random.PRNGKey(5))
+        assert episode.backend == "pymunk" and episode.actions == [int(a) for a in actions[0, 0] if a >= 0]
+        assert episode.solved == bool(solved[0, 0, 0]) == replay(level, player.env_params, episode.actions)
+    fast = player.play(iphyre.levels[iphyre.fast[0]], lane=0, greedy=True)
+    assert fast.backend == "jax"
+    # `vsfl view`'s replay of it: the pymunk episode's actions, drawn on pymunk (the same outcome)
+    from vsfl.view.replays import ReplayStore
+
+    meta = ReplayStore().policy(level, checkpoint.checkpoint_root(tmp_path / "run") / "1", lane=1, greedy=True,
+                                seed=5, label={})
+    assert meta["backend"] == "pymunk" and meta["actions"] == player.play(level, lane=1, greedy=True).actions
+    assert meta["solved"] == meta["played_solved"] and "played it on the pymunk reference" in meta["note"]

@@ -359,6 +359,28 @@ def test_sweep_without_sweep_json_is_every_run_below_it(tmp_path):
     assert sorted(r.name for r in app.runs.values()) == ["one", "two"]
 
 
+def test_a_vsfl_sweep_shows_its_started_runs_by_method_and_seed_and_names_the_others(tmp_path):
+    from vsfl.experiments import sweep as sw
+
+    runs = [sw.SweepRun("dr", 0), sw.SweepRun("dr", 1), sw.SweepRun("sfl", 0)]
+    sw.write_manifest(tmp_path / "s", sw.SweepSettings(preset="tiny"), runs)
+    write_run(runs[0].folder(tmp_path / "s"), method="dr", seeds=(0,))
+    write_run(runs[2].folder(tmp_path / "s"), method="sfl", seeds=(0,))
+    app = App([str(tmp_path / "s")])
+    sweep = ok(app, "/api/sweep/w0")
+    assert [r["name"] for r in sweep["runs"]] == ["dr/seed-0", "sfl/seed-0"] and sweep["not_started"] == ["dr/seed-1"]
+
+
+def test_a_runs_iphyre_test_set_is_found_with_its_pymunk_games():
+    from vsfl.view.app import _suite_levels
+
+    iphyre = load_level_set("iphyre", allow_pymunk=True)  # as an evaluation during training holds it
+    found = _suite_levels("iphyre")
+    assert [n for n, _ in found] == iphyre.names and len(found) == 40
+    assert [lv.stable_hash() for _, lv in found] == [lv.stable_hash() for lv in iphyre.levels]
+    assert [n for n, _ in _suite_levels("handmade")] == load_level_set("handmade").names
+
+
 # ------------------------------------------------------------------------------ the server
 def test_server_serves_the_page_static_files_and_api(app):
     server = make_server(app, port=0)
