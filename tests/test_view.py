@@ -379,6 +379,10 @@ def test_a_runs_iphyre_test_set_is_found_with_its_pymunk_games():
     assert [n for n, _ in found] == iphyre.names and len(found) == 40
     assert [lv.stable_hash() for _, lv in found] == [lv.stable_hash() for lv in iphyre.levels]
     assert [n for n, _ in _suite_levels("handmade")] == load_level_set("handmade").names
+    app = App(["iphyre"])  # the level page says which backend a policy replay plays on
+    fast, slow = ok(app, "/api/collection/c0/level/0"), ok(app, "/api/collection/c0/level/30")
+    assert fast["batched_backend"] and fast["batched_refusal"] is None
+    assert not slow["batched_backend"] and "balls" in slow["batched_refusal"]
 
 
 # ------------------------------------------------------------------------------ the server

@@ -18,7 +18,8 @@ Endpoints (GET; JSON unless said; errors are ``{"error": "..."}`` with status 40
     /api/items                                   every collection, run and sweep
     /api/collection/C                            summary and one row per level (`levels.Collection.row`)
     /api/collection/C/log                        the attempt log and its counts by status and reason
-    /api/collection/C/level/I                    one level: row, I-PHYRE JSON, known plans, runs to play it
+    /api/collection/C/level/I                    one level: row, I-PHYRE JSON, known plans, runs to play it,
+                                                 whether the batched simulator runs it (else why not)
     /api/collection/C/level/I/picture.png?size=N the level drawn (PNG; thumbnails with size=160)
     /api/replay?collection=C&level=I&plan=JSON   a replay of a click plan
     /api/replay?collection=C&level=I&run=R&checkpoint=K&lane=L&greedy=0|1&seed=S
@@ -356,10 +357,13 @@ class App:
         if row.get("suite_plan") and row.get("suite_plan") != row.get("plan"):
             plans.append({"label": "the suite's solving plan", "plan": row["suite_plan"]})
         plans.append({"label": "no clicks", "plan": []})
+        from vsfl.game.level import fast_backend_refusal
+
         level = c.levels[index]
+        refusal = fast_backend_refusal(level)
         return {"collection": {"id": c.id, "name": c.name, "kind": c.kind, "levels": c.size}, "row": row,
                 "level": level.to_dict(), "eliminable_blocks": list(level.eliminable_blocks), "plans": plans,
-                "policies": self.policies()}
+                "policies": self.policies(), "batched_backend": refusal is None, "batched_refusal": refusal}
 
     def picture(self, c: L.Collection, index: int, size: int):
         from vsfl.game.render import render_level

@@ -411,7 +411,9 @@ async function levelPage(cid, index) {
     } }, "play policy");
     policyBox = h("div", { class: "controls" }, h("label", {}, "run ", runSel), h("label", {}, "checkpoint ", ckSel),
       h("label", {}, "lane (seed) ", lane), h("label", {}, "actions ", mode), h("label", {}, "seed ", seed), button,
-      h("span", { class: "muted" }, "the first episode on the training env, its actions replayed on pymunk (the first play compiles: seconds)"));
+      h("span", { class: "muted" }, data.batched_backend
+        ? "the first episode on the training env, its actions replayed on pymunk (the first play compiles: seconds)"
+        : `the first episode on the pymunk reference, as the evaluation plays this level (the batched simulator cannot run it: ${data.batched_refusal})`));
   }
   const info = h("table", { id: "level-info" }, Object.entries(row).filter(([k]) => !["plan", "suite_plan"].includes(k))
     .map(([k, v]) => h("tr", {}, h("th", {}, k), h("td", {}, v === null || v === undefined ? "n/a" :
