@@ -60,6 +60,7 @@ def test_eval_cvar_writes_per_seed_cvar_beside_the_random_policy(tiny_checkpoint
     assert data["random_policy"]["levels_played"] == 12
     assert (out / "cvar.png").stat().st_size > 5000
     assert "random policy" in result.stdout and "CVaR 0.25" in result.stdout
+    assert "48/48 episodes" in result.stderr and "episodes/s" in result.stderr  # the random policy's bar
 
 
 @pytest.mark.slow

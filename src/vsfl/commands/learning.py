@@ -338,10 +338,22 @@ def _evaluate_cvar(root: Path, iteration: int, out: Path | None, episodes: int, 
     chosen = tuple(alphas) if alphas else cv.DEFAULT_ALPHAS
     for a in chosen:
         cv.cvar([0.0], a)  # a bad --alpha fails before any work
+    from vsfl.progress import progress_bar, rate_advance
+
     console = _console()
-    console.print(f"CVaR: {levels:,} fresh {generator} levels x {episodes} episodes, checkpoint {iteration}")
-    result = cv.evaluate_cvar(root / str(iteration), generator=generator, levels=levels, episodes=episodes,
-                              alphas=chosen, seed=seed)
+    console.print(f"CVaR: {levels:,} fresh {generator} levels x {episodes} episodes, checkpoint {iteration} (the "
+                  "policy's episodes in one batch, then the random policy's)", soft_wrap=True)
+    with progress_bar(unit="episodes", field="rate", console=console) as bar:
+        task = bar.add_task("random policy", total=levels * episodes, rate="", start=False)
+        advance = rate_advance(bar, task, "episodes")
+
+        def started(n: int) -> None:  # the clock starts with the random policy's first episodes
+            if bar.tasks[task].start_time is None:
+                bar.start_task(task)
+            advance(n)
+
+        result = cv.evaluate_cvar(root / str(iteration), generator=generator, levels=levels, episodes=episodes,
+                                  alphas=chosen, seed=seed, progress=started)
     written = cv.write_cvar(out if out is not None else root.parent / f"cvar-{iteration}", result)
     print("\n".join(cv.cvar_lines(result)))  # the result, on stdout
     console.print("wrote " + ", ".join(str(p) for p in written))
