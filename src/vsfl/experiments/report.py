@@ -446,7 +446,9 @@ def _eval_result_html(result: dict) -> str:
                          _pct(None if h is None else h["random_policy"]), _pct(None if h is None else h["solvable"])])
     mode = "greedy" if result.get("greedy") else f"{result.get('episodes')} episodes per level"
     notes = "".join(f"<li>{_e(n)}</li>" for n in result.get("notes") or [])
-    return (f"<p>checkpoint {_e(result.get('checkpoint'))} ({mode}, {len(result.get('lanes') or [])} lane(s))</p>"
+    where = result.get("checkpoint")
+    where = ", ".join(map(str, where)) if isinstance(where, list) else where  # a sweep's method: one per seed
+    return (f"<p>checkpoint {_e(where)} ({mode}, {len(result.get('lanes') or [])} lane(s))</p>"
             + table(["set", "levels", "success", "± s.e.", P.RANDOM_LABEL, P.SOLVABLE_LABEL], rows,
                     [False, True, True, True, True, True])
             + (f"<ul>{notes}</ul>" if notes else ""))
