@@ -636,3 +636,26 @@ def test_a_real_run_page_and_policy_replay_in_the_browser(browser, tiny_run, tmp
         server.shutdown()
         server.server_close()
     assert server.errors == []
+
+
+@pytest.mark.slow
+def test_a_vsfl_sweep_page_names_its_runs_not_started_in_the_browser(browser, tmp_path):
+    from selenium.webdriver.common.by import By
+
+    from vsfl.experiments import sweep as sw
+
+    runs = [sw.SweepRun("dr", 0), sw.SweepRun("dr", 1)]
+    sw.write_manifest(tmp_path / "s", sw.SweepSettings(preset="tiny"), runs)
+    write_run(runs[0].folder(tmp_path / "s"), method="dr", seeds=(0,))
+    server = make_server(App([str(tmp_path / "s")]), port=0)
+    serve_in_thread(server)
+    try:
+        open_page(browser, url_of(server) + "#/sweep/w0", "#sweep-runs")
+        cells = [td.text for td in browser.find_elements(By.CSS_SELECTOR, "#sweep-runs td:first-child")]
+        assert cells == ["dr/seed-0"]
+        assert browser.find_element(By.ID, "sweep-not-started").text.endswith("dr/seed-1")
+        check_clean_and_not_blank(browser, tmp_path / "screenshots", "sweep-not-started", min_colours=20)
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert server.errors == []
