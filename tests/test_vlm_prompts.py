@@ -45,6 +45,8 @@ def test_variant_table_matches_the_thesis_ablations():
         "variation-visual-think": (True, True, True),
         "shift": (True, True, True),
         "rotate": (True, True, True),
+        "online-think": (True, False, True),
+        "online": (True, False, False),
     }
     assert table["naive"].goal == "Generate a new game config."
     assert table["variation"].goal == APPENDIX_A_GOAL

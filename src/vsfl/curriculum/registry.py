@@ -54,7 +54,8 @@ def _config_type(method: str):
 
 
 def make_curriculum(method: str, config=None, level_source: LevelSource | None = None,
-                    pool: LevelArrays | None = None, mutator: Mutator | None = None) -> Curriculum:
+                    pool: LevelArrays | None = None, mutator: Mutator | None = None,
+                    pool_capacity: int | None = None) -> Curriculum:
     """The curriculum `method` (one of `METHODS`).
 
     config:       the method's config dataclass (`CONFIG_TYPES[method]`); None for the defaults.
@@ -63,16 +64,21 @@ def make_curriculum(method: str, config=None, level_source: LevelSource | None =
     pool:         a stacked LevelArrays (leading axis P), required by the v- methods.
     mutator:      `(key, level, n_edits) -> level` for accel/v-accel; None: the thesis' editor
                   (`vsfl.generators.make_mutator()`).
-    Raises `UserError` for an unknown method, a config of the wrong type or a missing pool."""
+    pool_capacity: v-sfl only: online V-SFL, the pool held in the state padded to this many
+                  levels so that levels can be added between chunks (`vsfl.make_vsfl`).
+    Raises `UserError` for an unknown method, a config of the wrong type, a missing pool or a
+    pool capacity given to another method."""
     config_type = _config_type(method)
     config = config_type() if config is None else config
     if type(config) is not config_type:
         raise UserError(f"method {method!r} takes a {config_type.__name__}, got {type(config).__name__}")
+    if pool_capacity is not None and method != "v-sfl":
+        raise UserError(f"a growing pool (--online) is for v-sfl, not {method}")
     if method in POOL_METHODS:
         if pool is None:
             raise UserError(f"method {method!r} needs a level pool (--pool)")
         if method == "v-sfl":
-            return make_vsfl(config, pool, name=method)
+            return make_vsfl(config, pool, name=method, capacity=pool_capacity)
         level_source = level_source or make_pool_source(pool)
     elif level_source is None:
         from vsfl.generators import make_generator

@@ -23,6 +23,9 @@ from vsfl.curriculum.scores import vsfl_weight
 from vsfl.curriculum.types import Callbacks, Curriculum
 from vsfl.game.level_arrays import LevelArrays
 
+LEARNABLE_BAND = 0.2
+"""A level counts as learnable when its success estimate is within this distance of alpha."""
+
 
 @struct.dataclass
 class VSFLState:
@@ -31,6 +34,33 @@ class VSFLState:
     success_rate: jnp.ndarray  # f32[N'] the estimates p
     iteration: jnp.ndarray  # i32[] PPO iterations done
     refreshes: jnp.ndarray  # i32[] evaluations done
+
+
+@struct.dataclass
+class OnlineVSFLState(VSFLState):
+    """`VSFLState` with the pool in it (online V-SFL, see the module docstring)."""
+
+    pool: LevelArrays  # LevelArrays[C]: the first pool_count levels are real, the rest padding
+    pool_count: jnp.ndarray  # i32[] levels in the pool
+    consumed: jnp.ndarray  # i32[] entries of the accepted-levels file taken up by the host
+
+
+def subsample_indices(key: jnp.ndarray, count: jnp.ndarray, capacity: int, num: int) -> jnp.ndarray:
+    """`num` distinct indices drawn uniformly without replacement from [0, count) (count a
+    traced i32[] with num <= count <= capacity): the first `num` of a random order of the
+    capacity slots in which every slot at or past `count` comes last."""
+    order = jnp.where(jnp.arange(capacity) < count, jax.random.uniform(key, (capacity,)), 2.0)
+    return jax.lax.top_k(-order, num)[1].astype(jnp.int32)
+
+
+def learnable_share(success_rate: jnp.ndarray, weights: jnp.ndarray, alpha: float,
+                    mask: jnp.ndarray | None = None) -> jnp.ndarray:
+    """The share of levels (of those where `mask`, NaN when none) with weight > 0 and success
+    within `LEARNABLE_BAND` of alpha."""
+    learnable = (weights > 0) & (jnp.abs(success_rate - alpha) <= LEARNABLE_BAND)
+    mask = jnp.ones_like(learnable) if mask is None else mask
+    total = mask.sum()
+    return jnp.where(total > 0, (learnable & mask).sum() / jnp.maximum(total, 1), jnp.nan).astype(jnp.float32)
 
 
 def sample_pool_indices(key: jnp.ndarray, weights: jnp.ndarray, buffer_indices: jnp.ndarray, pool_size: int,
@@ -47,23 +77,48 @@ def sample_pool_indices(key: jnp.ndarray, weights: jnp.ndarray, buffer_indices: 
     return jnp.where(uniform, anywhere, weighted).astype(jnp.int32), uniform
 
 
-def make_vsfl(config: VSFLConfig, pool: LevelArrays, name: str = "v-sfl") -> Curriculum:
-    """V-SFL over a stacked `pool` (leading axis P); see the module docstring."""
+def padded_pool(pool: LevelArrays, capacity: int) -> LevelArrays:
+    """`pool` (leading axis P <= capacity) padded to `capacity` with copies of its first level."""
+    size = pool_size(pool)
+    if capacity < size:
+        raise ValueError(f"an online pool's capacity ({capacity}) must hold its {size} initial levels")
+    return jax.tree.map(lambda x: jnp.concatenate([x, jnp.repeat(x[:1], capacity - size, axis=0)]), pool)
+
+
+def make_vsfl(config: VSFLConfig, pool: LevelArrays, name: str = "v-sfl", capacity: int | None = None) -> Curriculum:
+    """V-SFL over a stacked `pool` (leading axis P); see the module docstring. `capacity`:
+    online V-SFL, the pool held in the state (`OnlineVSFLState`) padded to `capacity` levels,
+    `pool_count` starting at P."""
     size = pool_size(pool)
     subsample = min(config.subsample_size, size)
+    online = capacity is not None
+    initial_pool = padded_pool(pool, capacity) if online else None
 
     def init(key):
-        return VSFLState(buffer_indices=jnp.zeros(subsample, jnp.int32), weights=jnp.zeros(subsample, jnp.float32),
-                         success_rate=jnp.zeros(subsample, jnp.float32), iteration=jnp.zeros((), jnp.int32),
-                         refreshes=jnp.zeros((), jnp.int32))
+        fields = dict(buffer_indices=jnp.zeros(subsample, jnp.int32), weights=jnp.zeros(subsample, jnp.float32),
+                      success_rate=jnp.zeros(subsample, jnp.float32), iteration=jnp.zeros((), jnp.int32),
+                      refreshes=jnp.zeros((), jnp.int32))
+        if not online:
+            return VSFLState(**fields)
+        return OnlineVSFLState(**fields, pool=initial_pool, pool_count=jnp.asarray(size, jnp.int32),
+                               consumed=jnp.zeros((), jnp.int32))
+
+    def pool_of(state):
+        return state.pool if online else pool
+
+    def count_of(state):
+        return state.pool_count if online else size
 
     def step(state: VSFLState, runner, key, callbacks: Callbacks, iteration=None):
         refresh_key, pick_key, rollout_key = jax.random.split(key, 3)
 
         def refresh(state, runner):
             subsample_key, estimate_key = jax.random.split(refresh_key)
-            indices = jax.random.choice(subsample_key, size, (subsample,), replace=False).astype(jnp.int32)
-            candidates = take_levels(pool, indices)
+            if online:
+                indices = subsample_indices(subsample_key, state.pool_count, capacity, subsample)
+            else:
+                indices = jax.random.choice(subsample_key, size, (subsample,), replace=False).astype(jnp.int32)
+            candidates = take_levels(pool_of(state), indices)
             runner, success_rate, finished = callbacks.estimate_success(runner, estimate_key, candidates)
             weights = jnp.where(finished > 0, vsfl_weight(success_rate, config.alpha), 0.0)
             state = state.replace(buffer_indices=indices, weights=weights.astype(jnp.float32),
@@ -78,9 +133,9 @@ def make_vsfl(config: VSFLConfig, pool: LevelArrays, name: str = "v-sfl") -> Cur
         due = (state.iteration if iteration is None else iteration) % config.update_interval == 0
         state, runner, metrics = cond_with_metrics(due, refresh, keep, state, runner)
 
-        indices, uniform = sample_pool_indices(pick_key, state.weights, state.buffer_indices, size,
+        indices, uniform = sample_pool_indices(pick_key, state.weights, state.buffer_indices, count_of(state),
                                                config.uniform_prob, callbacks.num_envs)
-        levels = take_levels(pool, indices)
+        levels = take_levels(pool_of(state), indices)
         runner, scores, rollout_metrics = callbacks.rollout_and_score(runner, rollout_key, levels, True)
 
         total = jnp.maximum(state.weights.sum(), jnp.finfo(jnp.float32).tiny)
@@ -90,7 +145,14 @@ def make_vsfl(config: VSFLConfig, pool: LevelArrays, name: str = "v-sfl") -> Cur
                    # the weighted mean success of B: where the sampler's mass sits
                    "curriculum/vsfl_sampled_mean_success": (state.weights * state.success_rate).sum() / total,
                    "curriculum/vsfl_uniform_fraction": uniform.mean(),
-                   "curriculum/vsfl_refreshes": state.refreshes}
+                   "curriculum/vsfl_refreshes": state.refreshes,
+                   "curriculum/vsfl_learnable_share": learnable_share(state.success_rate, state.weights, config.alpha)}
+        if online:
+            added = state.buffer_indices >= size  # B's levels that the online generator added
+            metrics.update({"curriculum/vsfl_pool_size": state.pool_count,
+                            "curriculum/vsfl_buffer_online_share": added.mean(),
+                            "curriculum/vsfl_online_learnable_share":
+                                learnable_share(state.success_rate, state.weights, config.alpha, added)})
         return state.replace(iteration=state.iteration + 1), runner, metrics
 
     return Curriculum(name=name, init=init, step=step)

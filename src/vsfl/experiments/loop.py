@@ -14,6 +14,7 @@ index unbatched so that their re-evaluation stays a real `lax.cond` under the vm
 * chunks of `iterations_per_chunk` iterations (`lax.scan`) run until every lane is done; the
   lanes are sharded over the JAX devices when their number divides evenly, else on one device;
 * after each chunk: metric lines (`metrics.jsonl`, one per iteration and still-active lane),
+  the `between_chunks` hook (which may change the state: online V-SFL adds levels to its pool),
   a checkpoint (`vsfl.ppo.checkpoint`, step = iterations run), the progress bar (training
   agent-steps of all lanes, with rate and ETA) and the `on_chunk` hook (evaluation).
 
@@ -288,6 +289,11 @@ class LoopRun:
     on_chunk: Callable[[TrainState, int, bool], None] | None = None
     extra_logs: Sequence[str] = ()
     on_resume: Callable[[int], None] | None = None
+    between_chunks: Callable[[TrainState, int], TrainState] | None = None
+    """(state, iterations_run) -> state, after every chunk (not before the first), before
+    `on_chunk` and the checkpoint: what it returns is what the run goes on with and saves. It
+    must keep every shape and dtype (the jitted chunk is not compiled again) and must not
+    block (it runs on the loop's thread)."""
 
 
 def run_loop(program: Program, run_dir: str | Path, *, resume: bool = False, run_info: dict | None = None,
@@ -397,8 +403,10 @@ class _Member:
             self.problem = (f"training diverged: {problem}; stopped without saving iterations {done + 1}-"
                             f"{done + self.config.iterations_per_chunk}, {kept} (try a lower --lr)")
             return
-        self.state = state
         self.done += self.config.iterations_per_chunk
+        if self.run.between_chunks is not None:
+            state = self.run.between_chunks(state, self.done)
+        self.state = state
         self.counters = progress_of(state)
         self.finished = min(self.counters["train_iterations"]) >= self.config.num_iterations
         self.timing.add("host", time.perf_counter() - host_started)

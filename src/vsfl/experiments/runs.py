@@ -13,6 +13,7 @@ two commands differ only in their spec and their program:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 from collections.abc import Callable, Mapping, Sequence
@@ -93,7 +94,10 @@ class RunParts:
     """One run as `start_or_resume` takes it (`start_or_resume_all` takes several): its folder,
     program and evaluation hook (None: none), the record for run.json, the info every
     checkpoint carries, whether it resumes (or `restart`s: the same run killed before its first
-    checkpoint), its level snapshots (file name -> LevelSet) and the notes printed first."""
+    checkpoint), its level snapshots (file name -> LevelSet) and the notes printed first;
+    `between_chunks` (`loop.LoopRun`'s) and `companion`, a context manager entered once run.json
+    is written and the resume point is known (it gets `resume`: whether the loop resumes), left
+    when the loop ends however it ends (online V-SFL: the generator worker)."""
 
     run_dir: Path
     program: Program
@@ -104,6 +108,11 @@ class RunParts:
     level_files: Mapping[str, LevelSet] | None = None
     notes: Sequence[str] = ()
     restart: bool = False
+    between_chunks: Callable[[TrainState, int], TrainState] | None = None
+    companion: Callable[[bool], contextlib.AbstractContextManager] | None = None
+    extra_logs: Sequence[str] = ()
+    """More JSONL files of the run folder (each line with an "iteration") that a resume truncates
+    to its checkpoint, like eval.jsonl."""
 
 
 def start_or_resume(run_dir: str | Path, program: Program, hook: EvalHook | None, *, record: dict, run_info: dict,
@@ -144,28 +153,34 @@ def start_or_resume_all(runs: Sequence[RunParts], *, label: str = "train", progr
         for run in runs:
             for note in run.notes:
                 console.print(f"note: {note}" if len(runs) == 1 else f"note: {run.run_dir.name}: {note}")
-    loop_runs, logs = [], []
-    try:
-        for run in runs:
-            on_chunk, tb_log = following(run.hook, run.run_dir, tensorboard)  # fails fast without tensorboardX
-            logs.append(tb_log)
-            if not run.resume:
-                run.run_dir.mkdir(parents=True, exist_ok=True)
-                # first (atomically): a folder killed before its first checkpoint restarts
-                write_run_file(run.run_dir / RUN_FILE, run.record)
-                for name, levels in (run.level_files or {}).items():
-                    write_levels(run.run_dir / name, levels)
-            hook = run.hook
-            loop_runs.append(LoopRun(program=run.program, run_dir=run.run_dir, resume=run.resume,
-                                     run_info=run.run_info, on_chunk=on_chunk,
-                                     extra_logs=(ev.EVAL_FILE, *(buffer_files if hook is not None and hook.buffer_log else ())),
-                                     on_resume=None if hook is None else (lambda step, h=hook: setattr(h, "last", step))))
-        return run_grid(loop_runs, progress=progress, checkpoint_every_s=checkpoint_every_s,
-                        stop_after_chunks=stop_after_chunks, label=label, note=console_note(console))
-    finally:
-        for tb_log in logs:
-            if tb_log is not None:
-                tb_log.close()
+    logs = []
+    with contextlib.ExitStack() as companions:
+        try:
+            loop_runs = []
+            for run in runs:
+                on_chunk, tb_log = following(run.hook, run.run_dir, tensorboard)  # fails fast without tensorboardX
+                logs.append(tb_log)
+                if not run.resume:
+                    run.run_dir.mkdir(parents=True, exist_ok=True)
+                    # first (atomically): a folder killed before its first checkpoint restarts
+                    write_run_file(run.run_dir / RUN_FILE, run.record)
+                    for name, levels in (run.level_files or {}).items():
+                        write_levels(run.run_dir / name, levels)
+                hook = run.hook
+                buffer_logs = buffer_files if hook is not None and hook.buffer_log else ()
+                loop_runs.append(LoopRun(program=run.program, run_dir=run.run_dir, resume=run.resume,
+                                         run_info=run.run_info, on_chunk=on_chunk,
+                                         extra_logs=(ev.EVAL_FILE, *buffer_logs, *run.extra_logs),
+                                         on_resume=None if hook is None else (lambda step, h=hook: setattr(h, "last", step)),
+                                         between_chunks=run.between_chunks))
+                if run.companion is not None:
+                    companions.enter_context(run.companion(run.resume))
+            return run_grid(loop_runs, progress=progress, checkpoint_every_s=checkpoint_every_s,
+                            stop_after_chunks=stop_after_chunks, label=label, note=console_note(console))
+        finally:
+            for tb_log in logs:
+                if tb_log is not None:
+                    tb_log.close()
 
 
 def load_spec(run_dir: str | Path, kind: str, noun: str, parse: Callable[[dict], Any]):

@@ -35,7 +35,9 @@ class Variant:
 
     name: its key in variants.toml (e.g. ``variation-visual-think``); goal: the goal sentence;
     example: whether the in-context example is shown; visual: whether its picture is attached
-    (to a seeing model only); think: whether a ``<think>`` part is asked for.
+    (to a seeing model only); think: whether a ``<think>`` part is asked for; learnable_examples:
+    the variant takes several examples with the current agent's success rate on each (online
+    re-grounding, `build_online_prompt`) instead of one.
     """
 
     name: str
@@ -44,6 +46,7 @@ class Variant:
     example: bool
     visual: bool
     think: bool
+    learnable_examples: bool = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,6 +94,7 @@ def variants() -> dict[str, Variant]:
             example=bool(spec["example"]),
             visual=bool(spec["visual"]),
             think=bool(spec["think"]),
+            learnable_examples=spec.get("examples", "one") == "learnable",
         )
     return out
 
@@ -195,6 +199,9 @@ def build_generator_prompt(
     """
     if isinstance(variant, str):
         variant = get_variant(variant)
+    if variant.learnable_examples:
+        raise UserError(f"variant {variant.name} takes the current policy's learnable levels as examples: "
+                        "it is for online re-grounding (vsfl train --online), not vsfl generate")
     pieces = _config()["pieces"]
     notes: list[str] = []
     attach = variant.visual and variant.example and vision
@@ -218,6 +225,60 @@ def build_generator_prompt(
     if attach:
         image_url = image_data_url(example_image if example_image is not None else render_example(example))
     return Prompt(_user_message(text, image_url), images_sent=int(image_url is not None), notes=tuple(notes))
+
+
+@dataclasses.dataclass(frozen=True)
+class LearnableExample:
+    """One in-context example of an online prompt: a level, its name in the prompt and the
+    current agent's success rate on it (in [0, 1])."""
+
+    name: str
+    level: Level
+    success: float
+
+
+def _percent(value: float) -> str:
+    return f"{100 * value:.0f}"
+
+
+def build_online_prompt(
+    variant: Variant | str,
+    examples: list[LearnableExample],
+    *,
+    target: float,
+    json_reply: bool,
+) -> Prompt:
+    """The generator's chat messages of online re-grounding (ours, docs/vlm.md): the thesis'
+    Appendix A prompt with `variant`'s goal (which names `target`, the success rate to aim at,
+    V-SFL's alpha) and, in place of its one example, each of `examples` with the agent's
+    success rate on it. Text only (no picture). Raises `UserError` for a variant that does not
+    take learnable examples, no example, or a rate outside [0, 1]."""
+    if isinstance(variant, str):
+        variant = get_variant(variant)
+    if not variant.learnable_examples:
+        raise UserError(f"variant {variant.name} takes one example, not the policy's learnable levels; "
+                        f"choose one of: {', '.join(n for n, v in variants().items() if v.learnable_examples)}")
+    if not examples:
+        raise UserError("an online prompt needs at least one example level")
+    for example in [*examples, LearnableExample("target", examples[0].level, target)]:
+        if not 0.0 <= example.success <= 1.0:
+            raise UserError(f"success rate of {example.name} must be in [0, 1], got {example.success}")
+    pieces = _config()["pieces"]
+    shown = "".join(
+        _substitute(pieces["learnable_example"], example_name=e.name, success_percent=_percent(e.success),
+                    example_json=level_prompt_json(e.level))
+        for e in examples
+    )  # fmt: skip
+    example_section = _substitute(pieces["learnable_examples_section"], examples=shown)
+    if json_reply:
+        format_section = pieces["format_json_think" if variant.think else "format_json"]
+    else:
+        format_section = pieces["format_tags_think" if variant.think else "format_tags"]
+    goal = _substitute(variant.goal, target_percent=_percent(target))
+    text = _substitute(
+        _read("generator.txt"), goal=goal, example_section=example_section, format_section=format_section
+    ).rstrip("\n")
+    return Prompt(_user_message(text, None), images_sent=0)
 
 
 def build_evaluator_prompt(
