@@ -4,6 +4,8 @@
                --seeds S --out RUN_DIR [--preset cpu|paper|tiny] [--resume] [--eval-every K]
                [--eval-suites S,S|none] [--eval-levels PATH] [--eval-episodes E] [--lr LR]
     vsfl train --method M,M,... --seeds S --out GRID_DIR ...   (a grid: GRID_DIR/<method>/ per method)
+    vsfl train --method v-sfl --online [--base-url URL --model NAME] [--online-setting KEY=VALUE] ...
+               (online re-grounding: the VLM keeps adding levels the current policy finds learnable)
     vsfl eval RUN_DIR|CKPT|SWEEP_DIR [--suite S ...] [--levels PATH ...] [--episodes 20] [--greedy] [--out DIR]
     vsfl finetune --from RUN_DIR|CKPT|scratch --levels SUITE[,SUITE]|PATH --steps N --out DIR
                [--mode multi|single] [--critic-from RUN_DIR] [--preset cpu] [--resume]
@@ -73,6 +75,11 @@ def train(
     curriculum: Annotated[list[str] | None, typer.Option(help="KEY=VALUE: change a field of the method's curriculum config (repeatable), e.g. alpha=0.1 for V-SFL (docs/curricula.md).")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", help="No progress bar.")] = False,
     tensorboard: Annotated[bool, typer.Option("--tensorboard", help="Also write TensorBoard event files to RUN_DIR/tensorboard (extra: tensorboard).")] = False,
+    online: Annotated[bool, typer.Option("--online", help="v-sfl: keep generating levels while training, prompted with the current policy's most learnable ones (docs/vlm.md, 'Online re-grounding').")] = False,
+    base_url: Annotated[str | None, typer.Option("--base-url", help="--online: an OpenAI-compatible server (default: the embedded model).")] = None,
+    model: Annotated[str | None, typer.Option("--model", help="--online: the model name the server knows (with --base-url).")] = None,
+    api_key_env: Annotated[str, typer.Option("--api-key-env", help="--online: environment variable holding the API key ('' for none).")] = "OPENAI_API_KEY",
+    online_setting: Annotated[list[str] | None, typer.Option(help="--online: KEY=VALUE (repeatable): examples, rollouts, band (LOW,HIGH), capacity, variant, seed, temperature, max_tokens, ...")] = None,
     stop_after_chunks: Annotated[int | None, typer.Option(hidden=True, help="Stop after N chunks (split a run).", callback=POSITIVE)] = None,
 ) -> None:
     """Train a policy with a curriculum method until the training-step budget is spent.
@@ -91,7 +98,9 @@ def train(
     console = _console()
     given = dict(method=method, preset=preset, steps=steps, seeds=seeds, pool=pool, lr=lr, eval_every=eval_every,
                  eval_suites=eval_suites, eval_levels=eval_levels, eval_episodes=eval_episodes, lanes=lanes,
-                 curriculum=curriculum)
+                 curriculum=curriculum, online=_online_options(online, base_url, model, api_key_env, online_setting))
+    if given["online"] is not None and ((method is not None and "," in method) or grid.is_grid(out)):
+        raise UserError("--online is for one v-sfl run, not a grid")
     if (method is not None and "," in method) or grid.is_grid(out):
         requests = _grid_requests(out, resume, given, console)
     else:
@@ -108,6 +117,29 @@ def train(
         console.print(f"{'finished' if finished else 'stopped (resume with --resume)'}: {request.run_dir}")
 
 
+def _online_options(online: bool, base_url: str | None, model: str | None, api_key_env: str,
+                    settings: list[str] | None) -> dict | None:
+    """`train_run.online_settings`' arguments of the --online options (None without --online)."""
+    if not online:
+        if base_url is not None or model is not None or settings:
+            raise UserError("--base-url, --model and --online-setting go with --online")
+        return None
+    return dict(base_url=base_url, model=model, api_key_env=api_key_env or None, settings=settings)
+
+
+def _online_base_url(spec, given: dict | None, out: Path) -> str | None:
+    """The model server of a resumed online run: --base-url as given again, else the recorded
+    one when it holds no redacted credentials; None for the embedded model."""
+    if spec.online is None or spec.online.get("base_url") is None:
+        return None
+    if given is not None and given.get("base_url"):
+        return given["base_url"]
+    stored = spec.online["base_url"]
+    if "***" in stored:
+        raise UserError(f"cannot resume {out}: its model server {stored} needs its credentials; give --base-url again")
+    return stored
+
+
 def _run_request(out: Path, resume: bool, given: dict, console):
     """The run `vsfl train` makes of its options in `out`: a fresh run, the same command again
     (its run.json matches: resumed, or restarted before its first checkpoint) or `--resume`
@@ -120,7 +152,8 @@ def _run_request(out: Path, resume: bool, given: dict, console):
             given["method"], preset=given["preset"] or "cpu", steps=given["steps"], seeds=1 if seeds is None else seeds,
             pool=given["pool"], lr=given["lr"], eval_every=given["eval_every"],
             eval_suites=suites_option(given["eval_suites"]), eval_levels=given["eval_levels"],
-            eval_episodes=given["eval_episodes"], lane_mode=given["lanes"] or "vmap", curriculum=given["curriculum"])
+            eval_episodes=given["eval_episodes"], lane_mode=given["lanes"] or "vmap", curriculum=given["curriculum"],
+            online=given.get("online"))
 
     restart = False
     fresh = None
@@ -153,13 +186,16 @@ def _run_request(out: Path, resume: bool, given: dict, console):
                         out)
         _check_same(spec.ppo.learning_rate, given["lr"], "--lr", out)
         _check_same(spec.lane_mode, given["lanes"], "--lanes", out)
+        if given.get("online") is not None and spec.online is None:
+            raise UserError(f"cannot resume {out} with --online: it trains on a static pool")
         if given["pool"] is not None and spec.pool is not None:
             _check_same(spec.pool["path"], given["pool"], "--pool", out)
     elif fresh is not None:
         spec, level_pool = fresh
     else:
         spec, level_pool = resolve()
-    return train_run.RunRequest(spec, level_pool, out, resume, restart)
+    return train_run.RunRequest(spec, level_pool, out, resume, restart,
+                                online_base_url=_online_base_url(spec, given.get("online"), out))
 
 
 def _grid_requests(out: Path, resume: bool, given: dict, console):

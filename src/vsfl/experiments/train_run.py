@@ -16,7 +16,9 @@ A run folder holds
   `eval/<set>/levels`, with the seed's train and score steps);
 * `buffer.jsonl`, `buffer_levels.jsonl` (methods with a level buffer): what the curriculum's
   buffer held at each evaluation, per seed (`vsfl.experiments.buffer_log`);
-* `checkpoints/<iteration>/` (`vsfl.ppo.checkpoint`, the two latest).
+* `checkpoints/<iteration>/` (`vsfl.ppo.checkpoint`, the two latest);
+* online V-SFL (`--online`): run.json's "online" settings, `online/` (the generator worker's
+  files) and `online_pool.jsonl` (the levels added to the pool; `vsfl.experiments.online_files`).
 
 `--steps N` is N training agent-steps per seed for every method (`PPOConfig.total_timesteps`,
 rounded down to whole iterations): PLR⊥ / ACCEL run about twice as many iterations as DR to
@@ -39,6 +41,7 @@ from vsfl.experiments import evaluate as ev
 from vsfl.experiments import headroom
 from vsfl.experiments.buffer_log import NO_BUFFER_METHODS, BufferLog
 from vsfl.experiments.loop import RUN_FILE, Program, check_run_folder, read_run_file
+from vsfl.experiments.online_files import ADDED_FILE, WORKER_LOG, OnlineSettings
 from vsfl.experiments.presets import budget_config, get_preset, with_options
 from vsfl.experiments.runs import EvalHook, RunParts, load_spec, start_or_resume_all
 from vsfl.experiments.testsets import (
@@ -48,6 +51,7 @@ from vsfl.experiments.testsets import (
     load_level_set,
     read_levels,
 )
+from vsfl.generators.vlm.redact import redact_url
 from vsfl.ppo import checkpoint
 from vsfl.ppo.config import PPOConfig
 from vsfl.ppo.train import TrainState, make_train, seed_keys
@@ -71,9 +75,12 @@ class TrainSpec:
     eval_every: int
     eval_greedy: bool = False
     lane_mode: str = "vmap"
+    online: dict | None = None
+    """Online re-grounding's settings (`online_files.OnlineSettings.to_json`), None for a static pool."""
 
     def to_json(self) -> dict:
-        return {"kind": "train", "method": self.method, "preset": self.preset, "seeds": self.seeds,
+        extra = {} if self.online is None else {"online": self.online}
+        return {**extra, "kind": "train", "method": self.method, "preset": self.preset, "seeds": self.seeds,
                 "ppo": self.ppo.to_dict(), "curriculum": {"type": type(self.curriculum).__name__,
                                                           **dataclasses.asdict(self.curriculum)},
                 "pool": self.pool, "steps": self.ppo.total_timesteps, "lane_mode": self.lane_mode,
@@ -86,11 +93,13 @@ def resolve_spec(method: str | None, preset: str = "cpu", steps: int | None = No
                  pool: str | None = None, lr: float | None = None, eval_every: int | None = None,
                  eval_suites: list[str] | None = None, eval_levels: list[str] | None = None,
                  eval_episodes: int | None = None, eval_greedy: bool = False,
-                 lane_mode: str = "vmap", curriculum: list[str] | None = None) -> tuple[TrainSpec, LevelSet | None]:
+                 lane_mode: str = "vmap", curriculum: list[str] | None = None,
+                 online: dict | None = None) -> tuple[TrainSpec, LevelSet | None]:
     """A `TrainSpec` from command-line values, and the training pool (V- methods); `curriculum`:
-    KEY=VALUE changes to the method's config at the preset (`presets.with_options`). Raises
-    `UserError` for an unknown method or preset, a pool given to a non-V method, a missing or
-    empty pool, or bad sizes."""
+    KEY=VALUE changes to the method's config at the preset (`presets.with_options`); `online`:
+    online re-grounding (v-sfl only), `online_settings`' arguments. Raises `UserError` for an
+    unknown method or preset, a pool given to a non-V method, a missing or empty pool, bad
+    sizes or online settings."""
     if method is None:
         raise UserError(f"--method is required: one of {', '.join(METHODS)}")
     if method not in METHODS:
@@ -115,12 +124,62 @@ def resolve_spec(method: str | None, preset: str = "cpu", steps: int | None = No
                      "size": pool_set.size, "left_out": pool_set.notes}
     elif pool is not None:
         raise UserError(f"--pool is for the pool methods ({', '.join(POOL_METHODS)}), not {method}")
+    online_record = None
+    if online is not None:
+        if method != "v-sfl":
+            raise UserError(f"--online re-grounds the pool of v-sfl, not {method}")
+        online_record = online_settings(pool_size=pool_set.arrays.ball.shape[0], **online).to_json()
     spec = TrainSpec(method=method, preset=preset, seeds=list(range(seeds)), ppo=config,
                      curriculum=with_options(chosen.curriculum_config(method), curriculum), pool=pool_info,
                      eval_suites=eval_suites,
                      eval_levels=list(eval_levels or []), eval_episodes=episodes, eval_every=every,
-                     eval_greedy=eval_greedy, lane_mode=lane_mode)
+                     eval_greedy=eval_greedy, lane_mode=lane_mode, online=online_record)
     return spec, pool_set
+
+
+ONLINE_EXTRA_CAPACITY = 1000
+"""Levels an online pool can take beyond its initial ones unless `capacity` is set."""
+
+
+def online_settings(pool_size: int, base_url: str | None = None, model: str | None = None,
+                    api_key_env: str | None = "OPENAI_API_KEY", settings: list[str] | None = None) -> OnlineSettings:
+    """The `OnlineSettings` of `vsfl train --online`: the model (`base_url` None: the embedded
+    one, which takes no `model`), and KEY=VALUE changes of its fields (`--online-setting`,
+    e.g. examples=3, rollouts=200, band=0.05,0.9, capacity=2000)."""
+    if base_url is None and model is not None:
+        raise UserError("--model needs --base-url; without it the embedded model generates")
+    if base_url is not None and not model:
+        raise UserError("--model is required with --base-url (the model name the server knows)")
+    defaults = OnlineSettings.for_model(None if base_url is None else redact_url(base_url), model,
+                                        capacity=pool_size + ONLINE_EXTRA_CAPACITY, api_key_env=api_key_env)
+    fields = {f.name: f for f in dataclasses.fields(OnlineSettings)}
+    changes: dict[str, Any] = {}
+    for option in settings or []:
+        key, sep, text = (part.strip() for part in option.partition("="))
+        if not sep or key not in fields or key in ("base_url", "model", "api_key_env"):
+            tunable = [k for k in fields if k not in ("base_url", "model", "api_key_env")]
+            raise UserError(f"--online-setting {option!r}: expected KEY=VALUE with KEY one of {', '.join(tunable)}")
+        current = getattr(defaults, key)
+        try:
+            if isinstance(current, tuple):
+                value: Any = tuple(type(current[0])(v) for v in text.split(","))
+                if len(value) != 2:
+                    raise ValueError(text)
+            elif current is None:
+                value = None if text.lower() == "none" else int(text)
+            else:
+                value = type(current)(text)
+        except ValueError:
+            raise UserError(f"--online-setting {key}={text}: not a valid value") from None
+        changes[key] = value
+    result = dataclasses.replace(defaults, **changes)
+    if result.capacity < pool_size:
+        raise UserError(f"--online-setting capacity={result.capacity}: less than the pool's {pool_size} levels")
+    from vsfl.generators.vlm.prompts import get_variant
+
+    if not get_variant(result.variant).learnable_examples:
+        raise UserError(f"--online-setting variant={result.variant}: not an online prompt variant (online, online-think)")
+    return result
 
 
 def spec_from_json(data: dict) -> TrainSpec:
@@ -134,13 +193,15 @@ def spec_from_json(data: dict) -> TrainSpec:
                      ppo=PPOConfig.from_dict(data["ppo"]), curriculum=CONFIG_TYPES[data["method"]](**curriculum),
                      pool=data["pool"], eval_suites=e["suites"], eval_levels=e["levels"], eval_episodes=e["episodes"],
                      eval_every=e["every"], eval_greedy=e.get("greedy", False),
-                     lane_mode=data.get("lane_mode", "vmap"))
+                     lane_mode=data.get("lane_mode", "vmap"), online=data.get("online"))
 
 
 def make_program(spec: TrainSpec, pool: LevelSet | None) -> Program:
     """The loop program of a training run: `make_train` driven by the method's curriculum, one
     lane per seed."""
-    curriculum = make_curriculum(spec.method, spec.curriculum, pool=None if pool is None else pool.arrays)
+    capacity = None if spec.online is None else OnlineSettings.from_json(spec.online).capacity
+    curriculum = make_curriculum(spec.method, spec.curriculum, pool=None if pool is None else pool.arrays,
+                                 pool_capacity=capacity)
     train = make_train(spec.ppo, curriculum)
     return Program.from_train(train, [{"seed": s} for s in spec.seeds], lambda: train.init_lanes(seed_keys(spec.seeds)),
                               lane_mode=spec.lane_mode)
@@ -187,6 +248,9 @@ class RunRequest:
     run_dir: Path
     resume: bool = False
     restart: bool = False
+    online_base_url: str | None = dataclasses.field(default=None, repr=False)
+    """Online runs: the model server's URL as given (it may hold credentials; run.json keeps its
+    redacted form), None for the embedded model."""
 
 
 def train_all(runs: list[RunRequest], *, progress: bool = True, stop_after_chunks: int | None = None, console=None,
@@ -200,7 +264,7 @@ def train_all(runs: list[RunRequest], *, progress: bool = True, stop_after_chunk
         s = run.spec
         key = json.dumps([s.ppo.to_dict(), s.eval_suites, s.eval_levels, s.eval_episodes, s.eval_greedy])
         part = run_parts(s, run.pool, run.run_dir, resume=run.resume, console=console, restart=run.restart,
-                         evaluator=evaluators.get(key))
+                         evaluator=evaluators.get(key), online_base_url=run.online_base_url)
         if part.hook is not None:
             evaluators.setdefault(key, part.hook.evaluator)
         parts.append(part)
@@ -210,7 +274,8 @@ def train_all(runs: list[RunRequest], *, progress: bool = True, stop_after_chunk
 
 
 def run_parts(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, resume: bool = False, console=None,
-              restart: bool = False, evaluator: ev.Evaluator | None = None) -> RunParts:
+              restart: bool = False, evaluator: ev.Evaluator | None = None,
+              online_base_url: str | None = None) -> RunParts:
     """The training run `spec` in `run_dir` as `runs.start_or_resume_all` runs it: its program,
     evaluation hook, run.json record, checkpoint info, pool snapshot and notes. `evaluator`: the
     zero-shot evaluator to share (a grid's runs evaluate on the same sets with the same
@@ -230,9 +295,20 @@ def run_parts(spec: TrainSpec, pool: LevelSet | None, run_dir: str | Path, *, re
     notes = notes + (pool.notes if pool is not None else []) + ([] if hook is None else hook.headroom_notes)
     if no_evaluation:
         notes.append("--eval-suites none and no --eval-levels: no zero-shot evaluation during this run")
+    online = None
+    if spec.online is not None:
+        from vsfl.experiments.loop import console_note
+        from vsfl.experiments.online import OnlinePool
+
+        online = OnlinePool(run_dir, OnlineSettings.from_json(spec.online), pool.levels, spec.curriculum.alpha,
+                            online_base_url, note=console_note(console))
+        notes.append(f"online re-grounding: a generator worker ({spec.online['base_url'] or 'the embedded model'}) "
+                     f"adds levels to the pool (up to {spec.online['capacity']}); its log: {Path(run_dir) / WORKER_LOG}")
     return RunParts(run_dir=Path(run_dir), program=program, hook=hook, record=info, run_info=_run_info(spec),
                     resume=resume, level_files=None if pool is None else {POOL_SNAPSHOT: pool}, notes=notes,
-                    restart=restart)
+                    restart=restart, between_chunks=None if online is None else online.between_chunks,
+                    companion=None if online is None else online.companion,
+                    extra_logs=() if online is None else (ADDED_FILE,))
 
 
 def buffer_log_of(spec: TrainSpec, run_dir: str | Path, lanes: list[dict]) -> BufferLog | None:
@@ -255,7 +331,7 @@ def load_run(run_dir: str | Path) -> tuple[TrainSpec, LevelSet | None]:
     return spec, pool
 
 
-COMPARED = ("method", "preset", "seeds", "ppo", "curriculum", "pool", "lane_mode", "eval")
+COMPARED = ("method", "preset", "seeds", "ppo", "curriculum", "pool", "lane_mode", "eval", "online")
 """The run.json fields that must match for a rerun of `vsfl train` to continue a run."""
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import hashlib
 import json
 import math
 import os
@@ -66,6 +67,8 @@ RECORD_FIELDS = {
     "latency_s": "wall time of the request including retries, seconds",
     "request_attempts": "HTTP tries made for this attempt (1 = no retry)",
     "created_at": "UTC time the record was written (ISO 8601)",
+    "checksum": "sha256 (16 hex digits) of the record without this field (`record_checksum`); written by a "
+    "writer opened with checksum=True (online re-grounding)",
 }
 """Every field of a record and what it holds (absent fields read as null)."""
 
@@ -80,6 +83,20 @@ def _finite(value: Any) -> Any:
     if isinstance(value, (list, tuple)):
         return [_finite(item) for item in value]
     return value
+
+
+def record_checksum(record: dict[str, Any]) -> str:
+    """sha256 (16 hex digits) of `record` without its "checksum" field, as canonical JSON (sorted
+    keys, no spaces): what a checksummed line carries, so that a reader can tell a line that was
+    written whole from a damaged one."""
+    body = {key: value for key, value in record.items() if key != "checksum"}
+    text = json.dumps(_finite(body), ensure_ascii=False, separators=(",", ":"), sort_keys=True, allow_nan=False)
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+def checksum_ok(record: dict[str, Any]) -> bool:
+    """Whether `record` carries a "checksum" that matches it (`record_checksum`)."""
+    return isinstance(record.get("checksum"), str) and record["checksum"] == record_checksum(record)
 
 
 def default_log_path(pool_path: str | Path) -> Path:
@@ -251,10 +268,12 @@ class PoolWriter:
     repairs torn tails, reads what is there (attempt indices done, accepted hashes, stats) and
     copies to the pool any accepted log record missing from it. The locks are held until `close`.
     durable: fsync after every record (crash-safe against power loss, not only kills).
+    checksum: every record written carries its `record_checksum`.
     Not thread-safe: call `add` from one thread.
     """
 
-    def __init__(self, pool_path: str | Path, log_path: str | Path | None = None, *, durable: bool = True):
+    def __init__(self, pool_path: str | Path, log_path: str | Path | None = None, *, durable: bool = True,
+                 checksum: bool = False):
         self.pool_path = Path(pool_path)
         self.log_path = Path(log_path) if log_path is not None else default_log_path(self.pool_path)
         if self.pool_path.resolve() == self.log_path.resolve():
@@ -265,6 +284,7 @@ class PoolWriter:
                 hint = " (give -o a file such as NAME.jsonl)" if what == "pool" else " (give --log a file)"
                 raise UserError(f"{path}: is {kind}, not a {what} file{hint}")
         self.durable = durable
+        self.checksum = checksum
         self._locks: list[FileLock] = []
         try:
             self._locks.append(FileLock(self.pool_path, "pool"))
@@ -334,6 +354,7 @@ class PoolWriter:
         rejection with reason ``duplicate`` before it is written.
         """
         record = dict(record)
+        record.pop("checksum", None)
         record.setdefault("version", RECORD_VERSION)
         digest = record.get("level_hash")
         if record.get("status") == "accepted":
@@ -346,6 +367,8 @@ class PoolWriter:
                     reason="duplicate",
                     detail=f"same scene as attempt {first}" if first is not None else "same scene as an earlier level",
                 )
+        if self.checksum:
+            record["checksum"] = record_checksum(record)
         self._append(self._log, record)
         if record.get("status") == "accepted":
             self._append(self._pool, record)
