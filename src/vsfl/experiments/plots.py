@@ -14,6 +14,12 @@
   runs from the same sources without one.
 * `finetune_single.png` (Figure 5.6): single-task fine-tuning, one panel per level, one line per
   run (mean over seeds).
+* `pool_learnability.png` (V-SFL runs, ours): the pool's learnability over training: the share of
+  its levels whose current success estimate is within 0.2 of alpha
+  (`curriculum/vsfl_learnable_share` at each re-evaluation of the buffer B, a uniform subsample
+  of the pool; mean +- s.e. over seeds), and for online runs (`--online`) the pool's size; so an
+  online run and the same run on the static pool compare in one `vsfl plot` command. summary.md
+  then adds its mean over training and its last value per run.
 * `summary.md` / `summary.json`: the final success per set and run (mean +- s.e. over seeds);
   summary.md adds, for training runs, the mean with its 95% two-way bootstrap interval over
   seeds and levels (`bootstrap_ci`), the steps per seed and the run's wall time.
@@ -377,6 +383,75 @@ def plot_zero_shot_curves(runs: list[RunData], path: Path) -> Path:
     return _save(plt, fig, path, axes)
 
 
+LEARNABLE_KEY = "curriculum/vsfl_learnable_share"
+POOL_SIZE_KEY = "curriculum/vsfl_pool_size"
+
+
+def metric_curves(run: RunData, key: str, refreshed_only: bool = False) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per lane (seed) of the run's metrics.jsonl (each part's, for a sweep): (train steps,
+    `key`), NaN skipped; `refreshed_only`: only iterations that re-evaluated V-SFL's buffer."""
+    lanes: dict[tuple, list[tuple[float, float]]] = {}
+    for folder in run.parts or [run.path]:
+        path = Path(folder) / "metrics.jsonl"
+        if not path.is_file():
+            continue
+        for text in path.read_text().splitlines():
+            try:
+                line = json.loads(text)
+            except json.JSONDecodeError:
+                continue  # a line cut by a kill
+            if refreshed_only and line.get("curriculum/vsfl_refreshed") != 1:
+                continue
+            if _finite(line.get(key)) and _finite(line.get("charts/train_steps")):
+                lanes.setdefault(lane_key(line), []).append((float(line["charts/train_steps"]), float(line[key])))
+    curves = []
+    for points in lanes.values():
+        points = sorted(dict(points).items())
+        curves.append((np.array([p[0] for p in points]), np.array([p[1] for p in points])))
+    return curves
+
+
+def learnability_rows(runs: list[RunData]) -> list[dict]:
+    """Per run with learnability records: its label, the mean over training of the pool's
+    learnable share (each lane's re-evaluations averaged, then the lanes) and the mean of the
+    lanes' last values; and for online runs the pool's final size (mean over lanes)."""
+    rows = []
+    for run in runs:
+        curves = metric_curves(run, LEARNABLE_KEY, refreshed_only=True)
+        if not curves:
+            continue
+        sizes = metric_curves(run, POOL_SIZE_KEY)
+        rows.append({"run": run.label, "mean": float(np.mean([c[1].mean() for c in curves])),
+                     "last": float(np.mean([c[1][-1] for c in curves])),
+                     "pool_size": float(np.mean([c[1][-1] for c in sizes])) if sizes else None})
+    return rows
+
+
+def plot_pool_learnability(runs: list[RunData], path: Path) -> Path:
+    """`pool_learnability.png` (see the module docstring)."""
+    online = [run for run in runs if metric_curves(run, POOL_SIZE_KEY)]
+    plt, fig, axes = _panels(2 if online else 1, width=5.0)
+    for index, run in enumerate(runs):
+        color = f"C{index % 10}"
+        for ax, key, refreshed in ((axes[0], LEARNABLE_KEY, True), *(((axes[1], POOL_SIZE_KEY, False),)
+                                                                     if run in online else ())):
+            grid, mean, se = mean_and_se(metric_curves(run, key, refreshed_only=refreshed))
+            if len(grid):
+                ax.plot(grid, mean, color=color, label=run.label, marker="." if len(grid) < 12 else None)
+                ax.fill_between(grid, mean - se, mean + se, color=color, alpha=0.2)
+    axes[0].set_title("pool learnability: share within 0.2 of alpha")
+    axes[0].set_ylabel("share of the pool's levels")
+    axes[0].set_ylim(-0.02, 1.02)
+    if online:
+        axes[1].set_title("pool size (online re-grounding)")
+        axes[1].set_ylabel("levels")
+    for ax in axes:
+        ax.set_xlabel("training steps")
+        ax.grid(alpha=0.3)
+    fig.suptitle("the training pool over training (mean ± s.e. over seeds)")
+    return _save(plt, fig, path, axes)
+
+
 def plot_zero_shot_box(runs: list[RunData], path: Path) -> Path:
     """Figure 5.4 (see the module docstring)."""
     names = list(dict.fromkeys(n for run in runs for n in set_names(run)))
@@ -525,6 +600,9 @@ def make_plots(paths: Sequence[str | Path], out_dir: str | Path, labels: Sequenc
     if train:
         written.append(plot_zero_shot_curves(train, out / "zero_shot_curves.png"))
         written.append(plot_zero_shot_box(train, out / "zero_shot_box.png"))
+    learnable = [r for r in train if metric_curves(r, LEARNABLE_KEY, refreshed_only=True)]
+    if learnable:
+        written.append(plot_pool_learnability(learnable, out / "pool_learnability.png"))
     if multi:
         written.append(plot_finetune_multi(multi, out / "finetune_multi.png",
                                            "multi-task fine-tuning (mean ± s.e. over seeds)"))
@@ -540,6 +618,12 @@ def make_plots(paths: Sequence[str | Path], out_dir: str | Path, labels: Sequenc
     if train:
         summary += ("\nFinal success, mean and 95% bootstrap interval over seeds and levels "
                     f"({BOOTSTRAP_DRAWS:,} draws), %:\n\n" + ci_markdown(train))
+    if learnable:
+        summary += ("\nPool learnability (share of the pool's levels whose success estimate is within 0.2 of "
+                    "alpha), %:\n\n| run | mean over training | last | pool size |\n|---|---|---|---|\n")
+        for row in learnability_rows(learnable):
+            size = "" if row["pool_size"] is None else f"{row['pool_size']:,.0f}"
+            summary += f"| {row['run']} | {100 * row['mean']:.1f} | {100 * row['last']:.1f} | {size} |\n"
     (out / "summary.md").write_text(summary)
     names, rows = summary_rows(runs)
     (out / "summary.json").write_text(json.dumps({"sets": names, "runs": rows, "headroom": headroom_rows(runs)},
