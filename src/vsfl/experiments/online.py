@@ -171,7 +171,7 @@ class OnlinePool:
         """The loop's hook (see the module docstring)."""
         cs = state.curriculum_state
         if self.levels is None:
-            self._rebuild(jax.device_get(cs))
+            self._rebuild(jax.device_get(cs.replace(pool=None)))
         self._check_worker()
         self.reader.poll()
         consumed = int(np.asarray(cs.consumed).reshape(-1)[0])
@@ -187,7 +187,7 @@ class OnlinePool:
             self._extend(added)
             self._record(iteration, added, count)
             state = state.replace(curriculum_state=cs)
-        self._write_examples(jax.device_get(cs), iteration)
+        self._write_examples(jax.device_get((cs.buffer_indices, cs.success_rate, cs.weights)), iteration)
         return state
 
     def _insert(self, cs: OnlineVSFLState, added: list[F.AcceptedLevel], count: int, consumed: int) -> OnlineVSFLState:
@@ -204,10 +204,10 @@ class OnlinePool:
             f.writelines(json.dumps({"iteration": iteration, "index": count + offset, "level_hash": entry.level_hash,
                                     **self.sources[count + offset]}) + "\n" for offset, entry in enumerate(added))
 
-    def _write_examples(self, cs, iteration: int) -> None:
-        indices = np.asarray(cs.buffer_indices).reshape(-1)
-        success = np.asarray(cs.success_rate).reshape(-1)
-        finished = np.asarray(cs.weights).reshape(-1) > 0
+    def _write_examples(self, buffer, iteration: int) -> None:
+        """The examples file from the lanes' buffers (buffer_indices, success_rate, weights)."""
+        indices, success, weights = (np.asarray(x).reshape(-1) for x in buffer)
+        finished = weights > 0
         order = np.lexsort((np.abs(success - self.alpha), ~finished))
         chosen, seen = [], set()
         for i in order:
