@@ -227,7 +227,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-attempts", type=int, default=None)
     args = parser.parse_args(argv)
     _ask_for_parent_death_signal()
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    def terminated(*_: Any) -> None:
+        log(f"worker {os.getpid()} stopped (SIGTERM)")
+        sys.exit(0)
+
+    signal.signal(signal.SIGTERM, terminated)
     parent = args.parent
 
     def alive() -> bool:
