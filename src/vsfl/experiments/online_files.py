@@ -39,8 +39,10 @@ BASE_URL_ENV = "VSFL_ONLINE_BASE_URL"
 """The environment variable that hands the worker the model server's URL (which may hold
 credentials, so it is on no command line and in no file)."""
 
-EMBEDDED = {"max_tokens": 400, "max_text_chars": 60, "radius_range": (5, 60), "min_blocks": 4}
-"""Request settings for the embedded model (those of `vsfl generate`'s embedded defaults)."""
+EMBEDDED = {"max_tokens": 400, "max_text_chars": 60, "radius_range": (5, 60), "min_blocks": 4, "examples": 2}
+"""Request settings for the embedded model: those of `vsfl generate`'s embedded defaults, and
+two examples (its server's context is 2048 tokens: the prompt with four 11-block examples and
+a 400-token reply come close to it)."""
 
 
 @dataclasses.dataclass(frozen=True)
