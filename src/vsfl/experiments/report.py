@@ -51,6 +51,8 @@ SWEEP_FILE = "sweep.json"
 FIGURES = {
     "zero_shot_curves.png": "Figure 5.3: zero-shot success over training (mean ± s.e. over seeds)",
     "zero_shot_box.png": "Figure 5.4: per-level zero-shot success at the final evaluation",
+    "pool_learnability.png": "The training pool's learnability over training: the share of its levels whose success "
+                             "is within 0.2 of alpha (V-SFL), and the size of an online pool (ours)",
     "finetune_single.png": "Figure 5.6: single-task fine-tuning",
     "finetune_multi.png": "Figure 5.7: multi-task fine-tuning",
     "finetune_critic_swap.png": "Figure 5.8: fine-tuning with a swapped critic",
