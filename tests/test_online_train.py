@@ -176,3 +176,21 @@ def test_kill_9_of_the_worker_and_of_the_trainer_loses_no_level_and_duplicates_n
     assert "resuming it" in resumed.stderr
     _, added = check_pool(out)
     assert set(before) <= {a["level_hash"] for a in added}  # nothing accepted before the kill is lost
+
+
+def test_a_dead_model_server_never_stops_training(env, tmp_path):
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    out = tmp_path / "run"
+    args = ["train", "--method", "v-sfl", "--preset", "tiny", "--steps", str(8 * 32 * 8), "--eval-suites", "none",
+            "--out", str(out), "--quiet", "--online", "--base-url", f"http://127.0.0.1:{port}/v1", "--model", "m",
+            "--api-key-env", ""]
+    result = subprocess.run(check=False, args=[*VSFL, *args], env=env, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr
+    assert "finished" in result.stderr and "Traceback" not in result.stderr
+    wait_for(lambda: "model unavailable: cannot reach the model server" in (out / F.WORKER_LOG).read_text(),
+             "the worker's line about the dead server", timeout=60)
+    assert lines(out / F.ADDED_FILE) == [] and F.read_examples(out / F.EXAMPLES_FILE)["iteration"] == 8
