@@ -359,6 +359,32 @@ def test_sweep_without_sweep_json_is_every_run_below_it(tmp_path):
     assert sorted(r.name for r in app.runs.values()) == ["one", "two"]
 
 
+def test_a_vsfl_sweep_shows_its_started_runs_by_method_and_seed_and_names_the_others(tmp_path):
+    from vsfl.experiments import sweep as sw
+
+    runs = [sw.SweepRun("dr", 0), sw.SweepRun("dr", 1), sw.SweepRun("sfl", 0)]
+    sw.write_manifest(tmp_path / "s", sw.SweepSettings(preset="tiny"), runs)
+    write_run(runs[0].folder(tmp_path / "s"), method="dr", seeds=(0,))
+    write_run(runs[2].folder(tmp_path / "s"), method="sfl", seeds=(0,))
+    app = App([str(tmp_path / "s")])
+    sweep = ok(app, "/api/sweep/w0")
+    assert [r["name"] for r in sweep["runs"]] == ["dr/seed-0", "sfl/seed-0"] and sweep["not_started"] == ["dr/seed-1"]
+
+
+def test_a_runs_iphyre_test_set_is_found_with_its_pymunk_games():
+    from vsfl.view.app import _suite_levels
+
+    iphyre = load_level_set("iphyre", allow_pymunk=True)  # as an evaluation during training holds it
+    found = _suite_levels("iphyre")
+    assert [n for n, _ in found] == iphyre.names and len(found) == 40
+    assert [lv.stable_hash() for _, lv in found] == [lv.stable_hash() for lv in iphyre.levels]
+    assert [n for n, _ in _suite_levels("handmade")] == load_level_set("handmade").names
+    app = App(["iphyre"])  # the level page says which backend a policy replay plays on
+    fast, slow = ok(app, "/api/collection/c0/level/0"), ok(app, "/api/collection/c0/level/30")
+    assert fast["batched_backend"] and fast["batched_refusal"] is None
+    assert not slow["batched_backend"] and "balls" in slow["batched_refusal"]
+
+
 # ------------------------------------------------------------------------------ the server
 def test_server_serves_the_page_static_files_and_api(app):
     server = make_server(app, port=0)
@@ -606,6 +632,29 @@ def test_a_real_run_page_and_policy_replay_in_the_browser(browser, tiny_run, tmp
                  timeout=300, what="policy replay")
         assert "checkpoint" in browser.find_element(By.ID, "replay-status").text
         check_clean_and_not_blank(browser, shots, "policy-replay")
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert server.errors == []
+
+
+@pytest.mark.slow
+def test_a_vsfl_sweep_page_names_its_runs_not_started_in_the_browser(browser, tmp_path):
+    from selenium.webdriver.common.by import By
+
+    from vsfl.experiments import sweep as sw
+
+    runs = [sw.SweepRun("dr", 0), sw.SweepRun("dr", 1)]
+    sw.write_manifest(tmp_path / "s", sw.SweepSettings(preset="tiny"), runs)
+    write_run(runs[0].folder(tmp_path / "s"), method="dr", seeds=(0,))
+    server = make_server(App([str(tmp_path / "s")]), port=0)
+    serve_in_thread(server)
+    try:
+        open_page(browser, url_of(server) + "#/sweep/w0", "#sweep-runs")
+        cells = [td.text for td in browser.find_elements(By.CSS_SELECTOR, "#sweep-runs td:first-child")]
+        assert cells == ["dr/seed-0"]
+        assert browser.find_element(By.ID, "sweep-not-started").text.endswith("dr/seed-1")
+        check_clean_and_not_blank(browser, tmp_path / "screenshots", "sweep-not-started", min_colours=20)
     finally:
         server.shutdown()
         server.server_close()

@@ -18,7 +18,8 @@ Endpoints (GET; JSON unless said; errors are ``{"error": "..."}`` with status 40
     /api/items                                   every collection, run and sweep
     /api/collection/C                            summary and one row per level (`levels.Collection.row`)
     /api/collection/C/log                        the attempt log and its counts by status and reason
-    /api/collection/C/level/I                    one level: row, I-PHYRE JSON, known plans, runs to play it
+    /api/collection/C/level/I                    one level: row, I-PHYRE JSON, known plans, runs to play it,
+                                                 whether the batched simulator runs it (else why not)
     /api/collection/C/level/I/picture.png?size=N the level drawn (PNG; thumbnails with size=160)
     /api/replay?collection=C&level=I&plan=JSON   a replay of a click plan
     /api/replay?collection=C&level=I&run=R&checkpoint=K&lane=L&greedy=0|1&seed=S
@@ -29,7 +30,8 @@ Endpoints (GET; JSON unless said; errors are ``{"error": "..."}`` with status 40
     /api/run/R/metric?name=M                     one training curve per lane
     /api/run/R/evaluations                       zero-shot success per set over training; heat maps
     /api/run/R/buffer                            what the curriculum's buffer held at each evaluation
-    /api/sweep/W                                 the runs of a sweep with their last success per set
+    /api/sweep/W                                 the runs of a sweep with their last success per set,
+                                                 and those of its sweep.json that had not started
 """
 
 from __future__ import annotations
@@ -123,11 +125,11 @@ class App:
         if path.is_dir():
             if is_run_folder(path):
                 return self._add_run(path)
-            runs, meta = sweep_runs(path)
+            runs, meta, not_started = sweep_runs(path)
             with self._lock:
                 wid = self._next_id("w", self.sweeps)
                 self.sweeps[wid] = {"id": wid, "name": path.name or str(path), "path": str(path), "meta": meta,
-                                    "runs": [self._add_run(run) for run in runs]}
+                                    "runs": [self._add_run(run) for run in runs], "not_started": not_started}
             return wid
         if path.suffix in (".json", ".jsonl") or "/" in spec or "\\" in spec:
             raise UserError(f"{spec}: no such file or folder")
@@ -355,10 +357,13 @@ class App:
         if row.get("suite_plan") and row.get("suite_plan") != row.get("plan"):
             plans.append({"label": "the suite's solving plan", "plan": row["suite_plan"]})
         plans.append({"label": "no clicks", "plan": []})
+        from vsfl.game.level import fast_backend_refusal
+
         level = c.levels[index]
+        refusal = fast_backend_refusal(level)
         return {"collection": {"id": c.id, "name": c.name, "kind": c.kind, "levels": c.size}, "row": row,
                 "level": level.to_dict(), "eliminable_blocks": list(level.eliminable_blocks), "plans": plans,
-                "policies": self.policies()}
+                "policies": self.policies(), "batched_backend": refusal is None, "batched_refusal": refusal}
 
     def picture(self, c: L.Collection, index: int, size: int):
         from vsfl.game.render import render_level
@@ -449,16 +454,18 @@ class App:
 
 
 def _suite_levels(name: str) -> list | None:
-    """The (name, level) pairs of suite `name` that the JAX backend runs, as a run's test set
-    holds them (`testsets.level_set` leaves the others out), read without building JAX arrays;
-    None when `name` is no present suite."""
+    """The (name, level) pairs of suite `name` as a run's test set holds them, read without
+    building JAX arrays: those the JAX backend runs (`testsets.level_set` leaves the others out),
+    or every level of a suite that plays the others on pymunk (``pymunk_fallback``: iphyre, an
+    evaluation set keeps them); None when `name` is no present suite."""
     from vsfl.game.level import fast_backend_refusal
-    from vsfl.generators.suites import load_suite, suite_path
+    from vsfl.generators.suites import load_suite, pymunk_fallback, read_suite, suite_path
 
     if "/" in name or not suite_path(name).is_file():
         return None
     try:
-        return [(n, lv) for n, lv in load_suite(name) if fast_backend_refusal(lv) is None]
+        keep_all = pymunk_fallback(read_suite(name))
+        return [(n, lv) for n, lv in load_suite(name) if keep_all or fast_backend_refusal(lv) is None]
     except UserError:
         return None
 

@@ -411,7 +411,9 @@ async function levelPage(cid, index) {
     } }, "play policy");
     policyBox = h("div", { class: "controls" }, h("label", {}, "run ", runSel), h("label", {}, "checkpoint ", ckSel),
       h("label", {}, "lane (seed) ", lane), h("label", {}, "actions ", mode), h("label", {}, "seed ", seed), button,
-      h("span", { class: "muted" }, "the first episode on the training env, its actions replayed on pymunk (the first play compiles: seconds)"));
+      h("span", { class: "muted" }, data.batched_backend
+        ? "the first episode on the training env, its actions replayed on pymunk (the first play compiles: seconds)"
+        : `the first episode on the pymunk reference, as the evaluation plays this level (the batched simulator cannot run it: ${data.batched_refusal})`));
   }
   const info = h("table", { id: "level-info" }, Object.entries(row).filter(([k]) => !["plan", "suite_plan"].includes(k))
     .map(([k, v]) => h("tr", {}, h("th", {}, k), h("td", {}, v === null || v === undefined ? "n/a" :
@@ -615,7 +617,9 @@ async function sweepPage(wid) {
       h("td", {}, r.preset || ""), h("td", { class: "num" }, (r.seeds || []).length), h("td", { class: "num" }, num(r.steps)),
       h("td", { class: "num" }, r.evaluations), sets.map((x) => h("td", { class: "num" }, pct(r.final_success[x]))))));
   setPage(sweep.name, [[sweep.name, null]], h("h1", {}, sweep.name, h("span", { class: "muted" }, ` (sweep, ${sweep.runs.length} runs)`)),
-    h("p", { class: "muted" }, sweep.path), h("p", {}, "last zero-shot success per set, mean over lanes:"), table);
+    h("p", { class: "muted" }, sweep.path), h("p", {}, "last zero-shot success per set, mean over lanes:"), table,
+    sweep.not_started.length ? h("p", { id: "sweep-not-started" }, `not started when vsfl view began (no run.json; ` +
+      `restart vsfl view to see them): ${sweep.not_started.join(", ")}`) : null);
 }
 
 // ------------------------------------------------------------------------------ router
