@@ -141,7 +141,7 @@ class OnlineWorker:
         made, wait = 0, BACKOFF_S[0]
         while self.alive() and (limit is None or made < limit):
             examples = F.read_examples(self.run_dir / F.EXAMPLES_FILE)
-            if examples is None or int(examples.get("capacity_left", 1)) <= 0:
+            if examples is None or not examples["examples"] or int(examples.get("capacity_left", 1)) <= 0:
                 self.sleep(POLL_S)
                 continue
             record = self.attempt(session, writer, examples)
