@@ -385,6 +385,114 @@ def test_a_runs_iphyre_test_set_is_found_with_its_pymunk_games():
     assert not slow["batched_backend"] and "balls" in slow["batched_refusal"]
 
 
+# ------------------------------------------------------------------------------ an online V-SFL run
+def online_level(x: float) -> Level:
+    from vsfl.game.builtin import template
+
+    return Level.from_dict({**template().to_dict(), "ball": [[x, 120, 20]]})
+
+
+ONLINE_LEVELS = [online_level(x) for x in (300, 310, 320)]
+
+
+def write_online_run(folder: Path) -> Path:
+    """`write_run`'s run as an online V-SFL run (`vsfl.experiments.online_files`'s files):
+    online/levels.jsonl accepts three levels (the third still waits: not in the pool);
+    online_pool.jsonl adds the first two as pool levels 3 and 4 (after iterations 2 and 3,
+    prompted by the examples of iterations 0 and 2); the last buffer snapshot holds pool levels
+    2, 0, 1, 3 and 4, and 5, which no file names."""
+    from vsfl.experiments import online_files as F
+    from vsfl.generators.vlm.pool import PoolWriter
+
+    write_run(folder, seeds=(0,))
+    pool = json.loads((folder / "pool.json").read_text())["levels"]
+    example_hashes = [Level.from_dict(pool[2]["level"]).stable_hash(), Level.from_dict(pool[0]["level"]).stable_hash()]
+    with PoolWriter(folder / F.LEVELS_FILE, folder / F.ATTEMPTS_FILE, checksum=True) as writer:
+        for attempt, (level, examples_iteration) in enumerate(zip(ONLINE_LEVELS, (0, 2, 4))):
+            writer.add({"attempt": attempt, "status": "accepted", "generator": "vlm-online", "variant": "online-think",
+                        "model": "scripted", "seed": 100 + attempt, "level": level.to_dict(),
+                        "level_hash": level.stable_hash(), "examples_iteration": examples_iteration,
+                        "example_hashes": example_hashes, "example_success": [0.5, 0.25],
+                        "random_success": 0.125 * (attempt + 1), "random_rollouts": 8})
+    (folder / F.ADDED_FILE).write_text("".join(json.dumps(
+        {"iteration": 2 + k, "index": 3 + k, "level_hash": level.stable_hash(), "entry": k,
+         "examples_iteration": 2 * k, "random_success": 0.125 * (k + 1), "attempt": k}) + "\n"
+        for k, level in enumerate(ONLINE_LEVELS[:2])))
+    buffer = [{"iteration": 4, "seed": 0, "train_steps": 512, "score": "weight", "size": 6,
+               "scores": [0.1, 0.5, 0.3, 0.9, 0.7, 0.2], "pool_indices": [2, 0, 1, 3, 4, 5],
+               "success": [0.9, 0.3, 0.6, 0.5, 0.25, 0.0]}]
+    (folder / "buffer.jsonl").write_text("".join(json.dumps(x) + "\n" for x in buffer))
+    record = json.loads((folder / "run.json").read_text())
+    record["online"] = {"base_url": None, "model": None, "capacity": 8}
+    (folder / "run.json").write_text(json.dumps(record))
+    return folder
+
+
+@pytest.fixture(scope="module")
+def online_run(tmp_path_factory) -> Path:
+    return write_online_run(tmp_path_factory.mktemp("online") / "v-sfl-online")
+
+
+def test_an_online_runs_buffer_entries_past_the_initial_pool_open_the_levels_added_online(online_run):
+    app = App([str(online_run)])
+    data = ok(app, "/api/run/r0/buffer")
+    pool, online = data["collections"]["pool"], data["collections"]["online"]
+    assert online is not None and ok(app, "/api/run/r0")["collections"]["online"] == online
+    entries = {e["pool_index"]: e for e in data["snapshots"][-1]["entries"]}
+    assert [(entries[i]["collection"], entries[i]["index"]) for i in (0, 1, 2)] == [(pool, 0), (pool, 1), (pool, 2)]
+    assert [(entries[i]["collection"], entries[i]["index"]) for i in (3, 4)] == [(online, 0), (online, 1)]
+    assert "collection" not in entries[5]  # no file names pool level 5
+    collection = ok(app, f"/api/collection/{online}")
+    assert collection["kind"] == "online" and collection["levels"] == 2  # the third level still waits
+    rows = collection["rows"]
+    assert [r["hash"] for r in rows] == [lv.stable_hash() for lv in ONLINE_LEVELS[:2]]
+    assert [r["pool_index"] for r in rows] == [3, 4] and [r["added_after_iteration"] for r in rows] == [2, 3]
+    assert [r["random_success"] for r in rows] == [0.125, 0.25]  # the worker's grounding
+    assert [(r["generator"], r["seed"]) for r in rows] == [("vlm-online", 100), ("vlm-online", 101)]
+    level = ok(app, f"/api/collection/{online}/level/1")
+    assert Level.from_dict(level["level"]) == ONLINE_LEVELS[1]
+    provenance = level["online"]
+    assert (provenance["run"], provenance["pool_index"], provenance["added_after_iteration"],
+            provenance["examples_iteration"]) == ("r0", 4, 3, 2)
+    assert [(e["collection"], e["index"], e["success"]) for e in provenance["examples"]] == [(pool, 2, 0.5),
+                                                                                                (pool, 0, 0.25)]
+    assert ok(app, f"/api/collection/{pool}/level/0")["online"] is None
+    status, png = get(app, f"/api/collection/{online}/level/0/picture.png?size=160")
+    assert status == 200 and np.array_equal(np.asarray(Image.open(io.BytesIO(png)).convert("RGB")),
+                                            np.asarray(render_level(ONLINE_LEVELS[0], size=160)))
+    meta = ok(app, f"/api/replay?collection={online}&level=0&plan=[]")  # replayable like a pool level
+    assert meta["mode"] == "plan" and meta["frames"] > 1
+
+
+def test_an_online_runs_view_follows_the_levels_it_adds(tmp_path):
+    from vsfl.experiments import online_files as F
+
+    run = write_online_run(tmp_path / "run")
+    app = App([str(run)])
+    online = ok(app, "/api/run/r0/buffer")["collections"]["online"]
+    assert ok(app, f"/api/collection/{online}")["levels"] == 2
+    with open(run / F.ADDED_FILE, "a") as f:  # the trainer takes up the third level as pool level 5
+        f.write(json.dumps({"iteration": 4, "index": 5, "level_hash": ONLINE_LEVELS[2].stable_hash(), "entry": 2,
+                            "examples_iteration": 4}) + "\n")
+    entries = {e["pool_index"]: e for e in ok(app, "/api/run/r0/buffer")["snapshots"][-1]["entries"]}
+    assert (entries[5]["collection"], entries[5]["index"]) == (online, 2)
+    assert ok(app, f"/api/collection/{online}/level/2")["online"]["examples_iteration"] == 4
+
+
+def test_a_run_without_online_levels_has_no_online_collection(tmp_path):
+    from vsfl.experiments import online_files as F
+
+    app = App([str(write_run(tmp_path / "static"))])
+    assert ok(app, "/api/run/r0/buffer")["collections"]["online"] is None
+    run = write_online_run(tmp_path / "damaged")
+    (run / F.LEVELS_FILE).write_text("")  # levels.jsonl lost: online_pool.jsonl's levels cannot be found
+    app = App([str(run)])
+    data = ok(app, "/api/run/r0/buffer")
+    assert data["collections"]["online"] is None
+    assert any("pool level 3" in note and "not in online/levels.jsonl" in note for note in data["collections"]["notes"])
+    assert all("collection" not in e for e in data["snapshots"][-1]["entries"] if e["pool_index"] >= 3)
+
+
 # ------------------------------------------------------------------------------ the server
 def test_server_serves_the_page_static_files_and_api(app):
     server = make_server(app, port=0)
@@ -571,6 +679,44 @@ def test_pages_in_a_headless_browser(browser, served, app, tmp_path):
     open_page(browser, url + "#/sweep/w0", "#sweep-runs")
     assert len(browser.find_elements(By.CSS_SELECTOR, "#sweep-runs tr")) == 3
     check_clean_and_not_blank(browser, shots, "sweep", min_colours=20)
+
+
+@pytest.mark.slow
+def test_an_online_runs_buffer_and_level_pages_in_the_browser(browser, online_run, tmp_path):
+    from selenium.webdriver.common.by import By
+
+    app = App([str(online_run)])
+    server = make_server(app, port=0)
+    serve_in_thread(server)
+    try:
+        url, shots = url_of(server), tmp_path / "screenshots"
+        open_page(browser, url + "#/run/r0", "#buffer-tiles .tile")
+        online = app.run_collections(app.runs["r0"])["online"]
+        tiles = browser.find_elements(By.CSS_SELECTOR, "#buffer-tiles .tile")
+        assert len(tiles) == 6
+        added = browser.find_elements(By.CSS_SELECTOR, f'#buffer-tiles a.tile[href^="#/level/{online}/"]')
+        assert [t.get_attribute("href").split("#")[1] for t in added] == [f"/level/{online}/0", f"/level/{online}/1"]
+        assert all("added online" in t.text for t in added)  # pool indices 3 and 4, highest score first
+        assert browser.find_element(By.CSS_SELECTOR, "#online-levels a").get_attribute("href").endswith(
+            f"#/collection/{online}")
+        browser.execute_script("document.getElementById('buffer-tiles').scrollIntoView()")
+        wait_for(browser, lambda d: images_loaded(d, "#buffer-tiles img"), what="buffer thumbnails")
+        check_clean_and_not_blank(browser, shots, "online-run")
+        added[1].click()
+        wait_for(browser, lambda d: d.find_elements(By.ID, "level-online"), what="the level added online")
+        note = browser.find_element(By.ID, "level-online").text
+        assert "as pool level 4, after iteration 3" in note and "examples of policy iteration 2" in note, note
+        assert json.loads(browser.find_element(By.ID, "level-json").text) == ONLINE_LEVELS[1].to_dict()
+        assert len(browser.find_elements(By.CSS_SELECTOR, "#level-online a.online-example")) == 2
+        browser.find_element(By.ID, "play-plan").click()
+        wait_for(browser, lambda d: int(d.find_element(By.ID, "replay-frame").get_attribute("data-frame")) >= 0,
+                 what="replay")
+        wait_for(browser, lambda d: images_loaded(d, "#replay-frame"), what="frame picture")
+        check_clean_and_not_blank(browser, shots, "online-level")
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert server.errors == []
 
 
 # ------------------------------------------------------------------------------ a real run (slow)

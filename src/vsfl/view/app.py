@@ -6,8 +6,9 @@ An argument is (`App.add`):
 * a pool file ``*.jsonl`` (or its log ``*.log.jsonl``) -> a pool: gallery and attempt log;
 * a ``vsfl-suite/1`` file, or a suite name (`vsfl suites`) -> a suite;
 * another ``*.json`` file of levels (one, a list, or ``{"levels": [...]}``) -> a level list;
-* a folder holding run.json -> a run; its pool snapshot, test sets and buffer levels become
-  collections of their own when the run page is first read;
+* a folder holding run.json -> a run; its pool snapshot, test sets, buffer levels and (online
+  V-SFL) the levels added to its pool online become collections of their own when the run page
+  is first read (the last followed as the run adds more);
 * any other folder -> a sweep: the runs its sweep.json lists, else every run folder below it.
 
 Anything else is a `UserError` (one line): a missing path, a file or folder that is none of
@@ -19,7 +20,8 @@ Endpoints (GET; JSON unless said; errors are ``{"error": "..."}`` with status 40
     /api/collection/C                            summary and one row per level (`levels.Collection.row`)
     /api/collection/C/log                        the attempt log and its counts by status and reason
     /api/collection/C/level/I                    one level: row, I-PHYRE JSON, known plans, runs to play it,
-                                                 whether the batched simulator runs it (else why not)
+                                                 whether the batched simulator runs it (else why not),
+                                                 and for a level added online its provenance
     /api/collection/C/level/I/picture.png?size=N the level drawn (PNG; thumbnails with size=160)
     /api/replay?collection=C&level=I&plan=JSON   a replay of a click plan
     /api/replay?collection=C&level=I&run=R&checkpoint=K&lane=L&greedy=0|1&seed=S
@@ -80,6 +82,7 @@ class App:
         self.replays = ReplayStore()
         self._derived: dict[str, dict[str, Any]] = {}
         self._float32_hashes: dict[str, list[str | None]] = {}
+        self._online_keys: dict[str, tuple | None] = {}  # run id -> online_pool.jsonl's (size, mtime) when read
         self._lock = threading.RLock()
         if specs:
             for spec in specs:
@@ -168,8 +171,10 @@ class App:
 
     # ------------------------------------------------------------------------ a run's collections
     def run_collections(self, run: RunFolder) -> dict[str, Any]:
-        """The run's pool snapshot, test sets and buffer levels as collections (made on first
-        use): {"pool": id or None, "sets": {set name: id}, "buffer": id or None, "notes": [...]}."""
+        """The run's pool snapshot, test sets, buffer levels and levels added online as
+        collections (made on first use; the online ones made again when online_pool.jsonl
+        changes, under the same id): {"pool": id or None, "sets": {set name: id}, "buffer": id
+        or None, "online": id or None, "notes": [...]}."""
         with self._lock:
             if run.id in self._derived:
                 derived = self._derived[run.id]
@@ -177,6 +182,7 @@ class App:
                 if derived["buffer"] is None and buffer_file.is_file() and buffer_file.stat().st_size:
                     derived["buffer"] = self._register(
                         lambda cid: L.buffer_collection(cid, run.name, buffer_file, self.measures)).id
+                self._refresh_online(run, derived)
                 return derived
             notes: list[str] = []
             pool_id = self._original_pool(run)
@@ -198,8 +204,32 @@ class App:
                         lambda cid: L.buffer_collection(cid, run.name, buffer_file, self.measures)).id
                 except UserError as exc:
                     notes.append(str(exc))
-            self._derived[run.id] = {"pool": pool_id, "sets": sets, "buffer": buffer_id, "notes": notes}
+            self._derived[run.id] = {"pool": pool_id, "sets": sets, "buffer": buffer_id, "online": None, "notes": notes}
+            self._refresh_online(run, self._derived[run.id])
             return self._derived[run.id]
+
+    def _refresh_online(self, run: RunFolder, derived: dict[str, Any]) -> None:
+        """(Re)make the collection of the levels added to `run`'s pool online when its
+        online_pool.jsonl has changed since it was last read (`levels.online_collection`)."""
+        from vsfl.experiments.online_files import ADDED_FILE
+
+        try:
+            stat = (run.path / ADDED_FILE).stat()
+            key: tuple | None = (stat.st_size, stat.st_mtime_ns)
+        except OSError:
+            key = None
+        if run.id in self._online_keys and self._online_keys[run.id] == key:
+            return
+        self._online_keys[run.id] = key
+        cid = derived["online"] or self._next_id("c", self.collections)
+        try:
+            made = L.online_collection(cid, run.name, run.path, self.measures, meta={"run": run.id, "run_name": run.name})
+        except UserError as exc:
+            derived["notes"].append(str(exc))
+            return
+        if made is not None:
+            self.collections[cid] = made
+            derived["online"] = cid
 
     def _original_pool(self, run: RunFolder) -> str | None:
         """The pool file a V- run trained on (run.json's pool path), as a pool collection (its
@@ -363,7 +393,35 @@ class App:
         refusal = fast_backend_refusal(level)
         return {"collection": {"id": c.id, "name": c.name, "kind": c.kind, "levels": c.size}, "row": row,
                 "level": level.to_dict(), "eliminable_blocks": list(level.eliminable_blocks), "plans": plans,
-                "policies": self.policies(), "batched_backend": refusal is None, "batched_refusal": refusal}
+                "policies": self.policies(), "batched_backend": refusal is None, "batched_refusal": refusal,
+                "online": self._online_provenance(c, index)}
+
+    def _online_provenance(self, c: L.Collection, index: int) -> dict[str, Any] | None:
+        """For a level added online (a collection of kind "online"): {run, run_name, pool_index,
+        added_after_iteration, examples_iteration, examples: [{hash, success, collection?,
+        index?, name?}]}, each example (a level the prompt showed) located in the run's pool or
+        among its levels added online where it is there; None for any other level."""
+        if c.kind != "online":
+            return None
+        info = c.info[index]
+        run = self.runs.get(str(c.meta.get("run")))
+        places: dict[str, tuple[str, int]] = {}
+        if run is not None:
+            derived = self.run_collections(run)
+            for cid in (derived["pool"], derived["online"]):
+                if cid is not None:
+                    for i, digest in enumerate(self.collections[cid].hashes):
+                        places.setdefault(digest, (cid, i))
+        hashes, success = info.get("example_hashes") or [], info.get("example_success") or []
+        examples = []
+        for k, digest in enumerate(hashes):
+            example: dict[str, Any] = {"hash": digest, "success": success[k] if k < len(success) else None}
+            if digest in places:
+                cid, i = places[digest]
+                example.update(collection=cid, index=i, name=self.collections[cid].names[i])
+            examples.append(example)
+        return {"run": c.meta.get("run"), "run_name": c.meta.get("run_name"),
+                **{k: info.get(k) for k in L.ONLINE_FIELDS}, "examples": examples}
 
     def picture(self, c: L.Collection, index: int, size: int):
         from vsfl.game.render import render_level
@@ -438,16 +496,21 @@ class App:
                 "headroom": baselines}
 
     def buffer(self, run: RunFolder) -> dict[str, Any]:
-        """`RunFolder.buffer` with each entry's level located: {"collection", "index"}."""
+        """`RunFolder.buffer` with each entry's level located: {"collection", "index"} (a pool
+        index past the initial pool: the level added online at that index)."""
         derived = self.run_collections(run)
         data = run.buffer()
         pool = self.collections.get(derived["pool"]) if derived["pool"] else None
+        online = self.collections.get(derived["online"]) if derived["online"] else None
+        online_at = {} if online is None else {info["pool_index"]: i for i, info in enumerate(online.info)}
         named_by_hash = any("hash" in e for snapshot in data["snapshots"] for e in snapshot["entries"])
         by_hash = self._levels_by_hash(pool, derived["buffer"]) if named_by_hash else {}
         for snapshot in data["snapshots"]:
             for entry in snapshot["entries"]:
                 if "pool_index" in entry and pool is not None and 0 <= entry["pool_index"] < pool.size:
                     entry["collection"], entry["index"] = pool.id, entry["pool_index"]
+                elif "pool_index" in entry and entry["pool_index"] in online_at:
+                    entry["collection"], entry["index"] = online.id, online_at[entry["pool_index"]]
                 elif "hash" in entry and entry["hash"] in by_hash:
                     entry["collection"], entry["index"] = by_hash[entry["hash"]]
         return {"method": run.method, **data, "collections": derived}

@@ -1,5 +1,6 @@
 """Level collections as `vsfl view` shows them: a pool, a suite, a file of levels, a run's pool
-snapshot or the levels its curriculum's buffer held, each level with what is known about it.
+snapshot, the levels its curriculum's buffer held or those online re-grounding added to its
+pool, each level with what is known about it.
 
 Per level (`Collection.rows`): name, hash, block and eliminable-block counts, where it came from
 (generator, model, prompt variant, attempt and seed: a pool record's fields, or a suite's
@@ -130,7 +131,8 @@ def suite_measures(extra_ground: Iterable[Path] = ()) -> Measures:
 @dataclasses.dataclass
 class Collection:
     """A list of levels with what is known of each. `kind`: pool, suite, levels (a file of
-    levels), run-pool (a run's pool snapshot) or buffer (the levels a run's buffer held).
+    levels), run-pool (a run's pool snapshot), buffer (the levels a run's buffer held) or
+    online (the levels online re-grounding added to a run's pool).
     `info[i]`: level i's source fields; `meta`: the collection's own description fields."""
 
     id: str
@@ -301,6 +303,68 @@ def buffer_collection(cid: str, run_name: str, path: Path, measures: Measures) -
         info.append({"first_held_at": entry.get("iteration")})
     return Collection(id=cid, kind="buffer", name=f"{run_name}: levels its buffer held", path=str(path), names=names,
                       levels=levels, info=info, measures=measures)
+
+
+ONLINE_FIELDS = ("pool_index", "added_after_iteration", "examples_iteration")
+"""Fields of a level added online (`online_collection`) beside its source fields."""
+
+
+def online_collection(cid: str, run_name: str, run_dir: Path, measures: Measures,
+                      meta: Mapping[str, Any] | None = None) -> Collection | None:
+    """The levels online re-grounding added to a run's pool (`vsfl.experiments.online_files`),
+    in pool order: one per line of ``online_pool.jsonl`` (its pool index, the iteration after
+    which the trainer added it, the iteration whose examples prompted it), the level being the
+    entry of ``online/levels.jsonl`` with that line's hash. ``info[i]``: the record's source
+    fields, `ONLINE_FIELDS`, ``example_hashes`` and ``example_success`` (the levels the prompt
+    showed and their success rates). The worker's random-policy success (over its ``rollouts``
+    episodes) is the level's ``random_success`` where no headroom file measured it. None when the
+    run added no level. A torn or unreadable line is skipped; a line whose level levels.jsonl
+    does not hold is left out and named in ``notes``; raises `UserError` (one line) when that
+    leaves none."""
+    from vsfl.experiments import online_files as F
+
+    added_path = run_dir / F.ADDED_FILE
+    if not added_path.is_file():
+        return None
+    lines = []
+    for raw in added_path.read_text(encoding="utf-8", errors="replace").splitlines():
+        try:
+            line = json.loads(raw)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(line, Mapping) and isinstance(line.get("index"), int) and isinstance(line.get("level_hash"), str):
+            lines.append(line)
+    if not lines:
+        return None
+    reader = F.AcceptedLevels(run_dir / F.LEVELS_FILE)
+    reader.poll()
+    by_hash = {entry.level_hash: entry for entry in reader.entries}
+    levels, names, info, notes, seen = [], [], [], [], set()
+    rates: dict[str, float] = {}
+    for line in lines:
+        index, digest = line["index"], line["level_hash"]
+        if index in seen:
+            continue
+        entry = by_hash.get(digest)
+        if entry is None:
+            notes.append(f"{F.ADDED_FILE}: pool level {index} (hash {digest}) is not in {F.LEVELS_FILE}; left out")
+            continue
+        seen.add(index)
+        record = entry.record
+        levels.append(entry.level)
+        names.append(f"online-{index:04d}")
+        info.append({**{k: record.get(k) for k in SOURCE_FIELDS}, "pool_index": index,
+                     "added_after_iteration": line.get("iteration"),
+                     "examples_iteration": line.get("examples_iteration", record.get("examples_iteration")),
+                     "example_hashes": record.get("example_hashes"), "example_success": record.get("example_success")})
+        if isinstance(record.get("random_success"), (int, float)):
+            rates[digest] = float(record["random_success"])
+    if not levels:
+        raise UserError(f"{notes[0]}" + (f" (and {len(notes) - 1} more such lines)" if len(notes) > 1 else ""))
+    own = dataclasses.replace(measures, ground={**rates, **measures.ground},
+                              sources=measures.sources + [str(run_dir / F.LEVELS_FILE)])
+    return Collection(id=cid, kind="online", name=f"{run_name}: levels added online", path=str(added_path),
+                      names=names, levels=levels, info=info, meta=dict(meta or {}), notes=notes, measures=own)
 
 
 def is_suite_file(path: Path) -> bool:

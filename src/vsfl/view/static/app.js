@@ -415,14 +415,15 @@ async function levelPage(cid, index) {
         ? "the first episode on the training env, its actions replayed on pymunk (the first play compiles: seconds)"
         : `the first episode on the pymunk reference, as the evaluation plays this level (the batched simulator cannot run it: ${data.batched_refusal})`));
   }
-  const info = h("table", { id: "level-info" }, Object.entries(row).filter(([k]) => !["plan", "suite_plan"].includes(k))
+  const info = h("table", { id: "level-info" }, Object.entries(row)
+    .filter(([k]) => !["plan", "suite_plan", "example_hashes", "example_success"].includes(k))
     .map(([k, v]) => h("tr", {}, h("th", {}, k), h("td", {}, v === null || v === undefined ? "n/a" :
       (k === "random_success" ? pct(v) : typeof v === "object" ? JSON.stringify(v) : String(v))))));
   const nav = h("p", {},
     index > 0 ? h("a", { href: `#/level/${cid}/${index - 1}`, id: "prev-level" }, "← previous") : null, " ",
     index + 1 < c.levels ? h("a", { href: `#/level/${cid}/${index + 1}`, id: "next-level" }, "next →") : null);
   setPage(row.name, [[c.name, `#/collection/${cid}`], [row.name, null]],
-    h("h1", {}, row.name, h("span", { class: "muted" }, ` (level ${index} of ${c.name})`)), nav,
+    h("h1", {}, row.name, h("span", { class: "muted" }, ` (level ${index} of ${c.name})`)), nav, onlineNote(data.online),
     h("div", { class: "layout" },
       h("div", { class: "panel", id: "player" }, img, h("div", { class: "bar" }, playButton, slider), label, timeline, status, outcome, gif),
       h("div", { style: "flex:1; min-width:380px" },
@@ -432,6 +433,19 @@ async function levelPage(cid, index) {
         h("h2", {}, "Replay a policy"), policyBox,
         h("h2", {}, "What is known of this level"), info,
         h("h2", {}, "Level JSON"), h("pre", { id: "level-json" }, JSON.stringify(data.level, null, 1)))));
+}
+
+// where a level added online came from: the run, its pool index, and the examples that prompted it
+function onlineNote(online) {
+  if (!online) return null;
+  const examples = online.examples.map((e, k) => [k ? ", " : "",
+    e.collection !== undefined ? h("a", { href: `#/level/${e.collection}/${e.index}`, class: "online-example" }, e.name) :
+      h("span", { class: "muted" }, `level ${e.hash}`), ` (success ${pct(e.success, 0)})`]);
+  return h("p", { class: "note", id: "level-online" },
+    "Added online to the pool of run ", h("a", { href: `#/run/${online.run}` }, online.run_name),
+    ` as pool level ${online.pool_index}, after iteration ${online.added_after_iteration ?? "?"}; ` +
+    `prompted by the examples of policy iteration ${online.examples_iteration ?? "?"}`,
+    examples.length ? [": ", ...examples.flat()] : "", ".");
 }
 
 // ------------------------------------------------------------------------------ a run
@@ -449,6 +463,8 @@ async function runPage(rid) {
       ["curriculum", run.curriculum ? JSON.stringify(run.curriculum) : null]]
       .filter(([, v]) => v !== null && v !== undefined).map(([k, v]) => h("tr", {}, h("th", {}, k), h("td", {}, String(v)))));
   const notes = (run.collections.notes || []).map((n) => h("p", { class: "note" }, n));
+  if (run.collections.online) notes.push(h("p", { id: "online-levels" }, "online re-grounding: ",
+    h("a", { href: `#/collection/${run.collections.online}` }, "the levels added to the pool while training")));
   const curves = h("div", { class: "charts", id: "training-curves" });
   const chosen = DEFAULT_METRICS.filter((m) => run.metrics.includes(m)).slice(0, 4);
   if (!chosen.length && run.metrics.length) chosen.push(run.metrics[0]);
@@ -591,8 +607,9 @@ async function drawBuffer(rid, run, box) {
     const out = [];
     for (const entry of shown) {
       const extra = `${snap.score} ${num(entry.score)}` + (entry.success !== undefined ? ` · p ${pct(entry.success, 0)}` : "") +
-        (entry.staleness !== undefined ? ` · stale ${entry.staleness}` : "");
-      if (entry.collection === undefined) { out.push(h("div", { class: "tile" }, h("div", { class: "caption" }, entry.hash || entry.pool_index), h("div", { class: "stats" }, extra))); continue; }
+        (entry.staleness !== undefined ? ` · stale ${entry.staleness}` : "") +
+        (entry.collection !== undefined && entry.collection === data.collections.online ? " · added online" : "");
+      if (entry.collection === undefined) { out.push(h("div", { class: "tile" }, h("div", { class: "caption" }, entry.hash || `pool level ${entry.pool_index}`), h("div", { class: "stats" }, extra))); continue; }
       const rows = await rowsOf(entry.collection);
       out.push(tileFor(entry.collection, rows[entry.index], extra));
     }
