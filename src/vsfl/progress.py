@@ -43,14 +43,25 @@ def progress_bar(label: str = "{task.description}", *, unit: str | None = None, 
     return Progress(*columns, console=console, disable=not enabled, transient=False)
 
 
-def rate_advance(bar: Progress, task: TaskID, unit: str, field: str = "rate") -> Callable[[int], None]:
-    """`advance(n)`: advance `task` by n and show its mean rate ("1,234 <unit>/s") in `field`."""
+def rate_advance(bar: Progress, task: TaskID, unit: str, field: str = "rate",
+                 start_on_first: bool = False) -> Callable[[int], None]:
+    """`advance(n)`: advance `task` by n and show its mean rate ("1,234 <unit>/s") in `field`.
+
+    `start_on_first` (a task added with ``start=False``): its clock starts at the first call,
+    and the rate counts only what came after it, so the first call's work (which may include a
+    compile) is in the count but not in the rate."""
+    before = [0]  # what the rate leaves out
 
     def advance(n: int) -> None:
+        if start_on_first and bar.tasks[task].start_time is None:
+            bar.start_task(task)
+            bar.advance(task, n)
+            before[0] = n
+            return
         bar.advance(task, n)
         t = bar.tasks[task]
         if t.elapsed:
-            bar.update(task, **{field: f"{t.completed / t.elapsed:,.0f} {unit}/s"})
+            bar.update(task, **{field: f"{(t.completed - before[0]) / t.elapsed:,.0f} {unit}/s"})
 
     return advance
 

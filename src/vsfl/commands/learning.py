@@ -378,9 +378,13 @@ def _evaluate_cvar(root: Path, iteration: int, out: Path | None, episodes: int, 
 
     console = _console()
     console.print(f"CVaR: {levels:,} fresh {generator} levels x {episodes} episodes, checkpoint {iteration} (the "
-                  "policy's episodes in one batch, then the random policy's)", soft_wrap=True)
+                  "policy's episodes in chunks of the batched env, every seed at once, then the random policy's)",
+                  soft_wrap=True)
     with progress_bar(unit="episodes", field="rate", console=console) as bar:
+        # the policy's clock starts after its first chunk, which compiles the play
+        policy = bar.add_task("policy", total=levels * episodes, rate="", start=False)
         task = bar.add_task("random policy", total=levels * episodes, rate="", start=False)
+        policy_advance = rate_advance(bar, policy, "episodes", start_on_first=True)
         advance = rate_advance(bar, task, "episodes")
 
         def started(n: int) -> None:  # the clock starts with the random policy's first episodes
@@ -389,7 +393,7 @@ def _evaluate_cvar(root: Path, iteration: int, out: Path | None, episodes: int, 
             advance(n)
 
         result = cv.evaluate_cvar(root / str(iteration), generator=generator, levels=levels, episodes=episodes,
-                                  alphas=chosen, seed=seed, progress=started)
+                                  alphas=chosen, seed=seed, progress=started, policy_progress=policy_advance)
     written = cv.write_cvar(out if out is not None else root.parent / f"cvar-{iteration}", result)
     print("\n".join(cv.cvar_lines(result)))  # the result, on stdout
     console.print("wrote " + ", ".join(str(p) for p in written))

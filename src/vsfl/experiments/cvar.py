@@ -48,9 +48,13 @@ def cvar_table(rates: np.ndarray, alphas: Sequence[float]) -> dict[str, float]:
 
 def evaluate_cvar(path: str | Path, generator: str = "random", levels: int = DEFAULT_LEVELS, episodes: int = 10,
                   alphas: Sequence[float] = DEFAULT_ALPHAS, seed: int = 0, level_seed: int = LEVEL_SEED,
-                  progress: Callable[[int], None] | None = None) -> dict:
+                  progress: Callable[[int], None] | None = None,
+                  policy_progress: Callable[[int], None] | None = None, chunk_size: int = 2048) -> dict:
     """CVaR of every lane of a checkpoint (a run folder's latest, or one checkpoint folder) on
-    `levels` fresh levels of `generator`. Returns {"checkpoint", "iteration", "generator",
+    `levels` fresh levels of `generator`. The policy's episodes are played by one `Evaluator`
+    (chunks of `chunk_size` envs); with `policy_progress` one chunk at a time, told of each
+    chunk's (level, episode) pairs (`levels` x `episodes` in all, whatever the lanes), with the
+    same results; `progress` is told of the random policy's episodes. Returns {"checkpoint", "iteration", "generator",
     "levels", "level_seed", "episodes", "alphas", "lanes": [{label, "mean", "cvar": {alpha:
     value}}], "random_policy": {"mean", "cvar"}, "success": per lane per level rates}."""
     import jax
@@ -71,7 +75,8 @@ def evaluate_cvar(path: str | Path, generator: str = "random", levels: int = DEF
     lanes = lane_labels(run_info, int(jax.tree.leaves(params)[0].shape[0]))
     drawn = sample_levels(generator, level_seed, levels)
     test = level_set(f"{generator}-fresh", [(f"{generator}-{level_seed}-{i}", lv) for i, lv in enumerate(drawn)])
-    success = Evaluator(networks, config.env_params(), [test], episodes=episodes)(params, jax.random.PRNGKey(seed))
+    evaluator = Evaluator(networks, config.env_params(), [test], episodes=episodes, chunk_size=chunk_size)
+    success = evaluator(params, jax.random.PRNGKey(seed), progress=policy_progress)
     rates = success[test.name]
     random_policy = random_policy_success(drawn, rollouts=episodes, seed=seed, progress=progress)
     played = random_policy.successes >= 0

@@ -15,6 +15,13 @@ devices, so an evaluation is reproducible on the same machine.
 
     evaluator = Evaluator(networks, env_params, sets, episodes=20)
     success = evaluator(params, key)   # {set name: f32 [lanes, levels]}, params with a lane axis
+    success = evaluator(params, key, progress=advance)  # the same, one chunk at a time
+
+With `progress`, the chunks are played one call per chunk index (every device's chunk of that
+index together), each with the key it gets in the one-call program, and `progress(n)` is told of
+each call's real (level, episode) pairs: the same results, bit for bit, as the one call, with a
+progress report between chunks. The chunk's shape is fixed (the last is padded), so that program
+is compiled once.
 """
 
 from __future__ import annotations
@@ -146,14 +153,35 @@ class Evaluator:
                 jnp.arange(num_lanes))
             return lanes(params, keys, levels)
 
+        def chunk_on_device(params, key, levels, device, c):
+            # Chunk c of one device: the keys and levels that lax.map gives it in `on_device`.
+            num_lanes = jax.tree.leaves(params)[0].shape[0]
+            keys = jax.vmap(lambda lane: jax.random.split(jax.random.fold_in(jax.random.fold_in(key, device), lane),
+                                                          num_chunks)[c])(jnp.arange(num_lanes))
+            chunk = jax.tree.map(lambda x: x[:, c] if self.per_lane else x[c], levels)
+            return jax.vmap(solved, in_axes=(0, 0, 0 if self.per_lane else None))(params, keys, chunk)
+
+        self.num_chunks = num_chunks
         if self.devices > 1:
             self._run = jax.pmap(on_device, in_axes=(None, None, 0, 0))
+            self._run_chunk = jax.pmap(chunk_on_device, in_axes=(None, None, 0, 0, None))
         else:
             self._run = jax.jit(lambda p, k, lv, d: on_device(p, k, jax.tree.map(lambda x: x[0], lv), d[0])[None])
+            self._run_chunk = jax.jit(lambda p, k, lv, d, c: chunk_on_device(
+                p, k, jax.tree.map(lambda x: x[0], lv), d[0], c)[None])
 
-    def __call__(self, params, key) -> dict[str, np.ndarray]:
+    def __call__(self, params, key, progress: Callable[[int], None] | None = None) -> dict[str, np.ndarray]:
+        """The success rates (class docstring). With `progress`, the batched env's part is
+        played one chunk index at a time, `progress(n)` told of each one's n real (level,
+        episode) pairs (`num_pairs` in all), with results equal to those without it (module
+        docstring); the pymunk part reports through `pymunk_progress`."""
         params = jax.device_get(params)  # replicated by pmap; may arrive sharded by the training loop
-        result = self._batched(params, key) if self._run is not None else {}
+        if self._run is None:
+            result = {}
+        elif progress is None:
+            result = self._batched(params, key)
+        else:
+            result = self._chunked(params, key, progress)
         if self.pymunk is None:
             return result
         rates = self.pymunk(params, jax.random.fold_in(key, self.PYMUNK_KEY))
@@ -169,7 +197,24 @@ class Evaluator:
 
     def _batched(self, params, key) -> dict[str, np.ndarray]:
         out = self._run(params, key, self.levels, jnp.arange(self.devices))  # [D, lanes, chunks, chunk]
-        out = np.asarray(jax.device_get(out)).swapaxes(0, 1)
+        return self._rates(np.asarray(jax.device_get(out)))
+
+    def _chunked(self, params, key, progress: Callable[[int], None]) -> dict[str, np.ndarray]:
+        devices = jnp.arange(self.devices)
+        # real pairs in chunk index c: device d's chunk c holds pairs (d * chunks + c) * chunk + [0, chunk)
+        starts = (np.arange(self.devices)[:, None] * self.num_chunks + np.arange(self.num_chunks)[None]) * self.chunk
+        real = np.clip(self.num_pairs - starts, 0, self.chunk).sum(axis=0)
+        parts = []
+        for c in range(self.num_chunks):
+            out = self._run_chunk(params, key, self.levels, devices, c)  # [D, lanes, chunk]
+            parts.append(np.asarray(jax.device_get(out)))
+            progress(int(real[c]))
+        return self._rates(np.stack(parts, axis=2))
+
+    def _rates(self, out: np.ndarray) -> dict[str, np.ndarray]:
+        """Per set, per lane and level, the solved share of its episodes, from the solved flags
+        [D, lanes, chunks, chunk] of every padded pair."""
+        out = out.swapaxes(0, 1)
         lanes = out.shape[0]
         solved = out.reshape(lanes, -1)[:, : self.num_pairs].reshape(lanes, -1, self.episodes)
         rates = solved.mean(axis=2).astype(np.float32)
