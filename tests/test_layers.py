@@ -3,7 +3,7 @@
 import ast
 from pathlib import Path
 
-ORDER = ["constants", "errors", "progress", "_jax_setup", "physics", "game", "generators", "grounding", "curriculum", "ppo",
+ORDER = ["constants", "errors", "progress", "processes", "_jax_setup", "physics", "game", "generators", "grounding", "curriculum", "ppo",
          "experiments", "bench", "view", "commands", "cli"]
 ROOT = Path(__file__).resolve().parents[1] / "src" / "vsfl"
 

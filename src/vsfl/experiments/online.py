@@ -45,6 +45,7 @@ from vsfl.experiments import online_files as F
 from vsfl.game.level import Level, fast_backend_refusal
 from vsfl.game.level_arrays import from_level, stack
 from vsfl.ppo.train import TrainState
+from vsfl.processes import terminate
 
 MAX_RESTARTS = 5
 """Worker starts in a row, without an accepted level in between, before the trainer gives up on it."""
@@ -103,14 +104,8 @@ class OnlinePool:
 
     def stop_worker(self) -> None:
         process, self.process = self.process, None
-        if process is None or process.poll() is not None:
-            return
-        process.terminate()
-        try:
-            process.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait(timeout=15)
+        if process is not None:
+            terminate(process, 15)
 
     @contextlib.contextmanager
     def companion(self, resume: bool) -> Iterator[OnlinePool]:

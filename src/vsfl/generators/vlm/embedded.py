@@ -28,6 +28,7 @@ from typing import Self
 
 from vsfl.errors import UserError
 from vsfl.generators.vlm.client import FREE, Endpoint
+from vsfl.processes import terminate
 
 EMBEDDED_MODEL_NAME = "gemma-3-270m-q4_k_m"
 """The model name vsfl sends to (and records for) the embedded server."""
@@ -194,12 +195,7 @@ class EmbeddedServer:
         if process is None:
             return
         if process.poll() is None:
-            process.terminate()
-            try:
-                process.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait(timeout=10)
+            terminate(process, 10)
             self.log_path.unlink(missing_ok=True)  # a clean run's log is of no further use
 
     def __enter__(self) -> Self:
