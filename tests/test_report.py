@@ -95,9 +95,11 @@ def test_the_report_of_tiny_runs_is_one_self_contained_file_with_every_figure_an
     assert result.returncode == 0, result.stderr
     text = out.read_text()
     parsed = assert_self_contained(text)
-    # Figures 5.3 and 5.4 (training runs), 5.7 (multi-task fine-tuning): one <img> each.
+    # Figures 5.3 and 5.4 (training runs), the pool's learnability (the V-SFL run), 5.7 (multi-task
+    # fine-tuning): one <img> each, in report order.
     alts = [attrs.get("alt", "") for tag, attrs in parsed.tags if tag == "img"]
-    assert len(alts) == 3 and [a.split(":")[0] for a in alts] == ["Figure 5.3", "Figure 5.4", "Figure 5.7"]
+    assert [a.split(":")[0] for a in alts] == ["Figure 5.3", "Figure 5.4", "The training pool's learnability over training",
+                                               "Figure 5.7"]
     runs = P.read_runs([sweep / "dr", sweep / "v-sfl"])
     headroom = P.headroom_rows(runs)
     body = " ".join(parsed.text)

@@ -23,6 +23,13 @@ Contracts:
   never write one run folder at once and a killed one never blocks its retry. Idempotent: a
   finished run returns at once; a partial one continues from its newest intact checkpoint and
   ends exactly as an uninterrupted run (`vsfl.experiments.loop`).
+* Threads: the task process takes the driver's `THREAD_VARIABLES` (`driver_threads()`, passed
+  as `run_one(..., environment=...)`), set or removed before JAX starts. Ray caps
+  OMP_NUM_THREADS at a task's CPUs (1); XLA:CPU sizes its thread pool by it, and a different
+  pool changes how its matrix products split their sums, so the run would differ from
+  `vsfl train`'s in the last float bits (measured: from the first iteration's values). With
+  the driver's setting, a sweep's run is `vsfl train`'s run bit for bit on the same machine. To
+  cap the threads of every task, set OMP_NUM_THREADS before `vsfl sweep`.
 * `sweep_runs(path)`: (method, seed, run folder) of every run of a sweep folder, for `vsfl plot`
   and `vsfl eval`; `is_sweep(path)` says whether a path is one.
 
@@ -50,6 +57,13 @@ MANIFEST = "sweep.json"
 FORMAT = "vsfl-sweep/1"
 LOCK_DIR = ".locks"
 LOG_DIR = "logs"
+THREAD_VARIABLES = ("OMP_NUM_THREADS",)
+"""Environment variables a task takes from the driver (module docstring, "Threads")."""
+
+
+def driver_threads() -> dict[str, str | None]:
+    """This process's `THREAD_VARIABLES` (None: unset), for `run_one(..., environment=...)`."""
+    return {name: os.environ.get(name) for name in THREAD_VARIABLES}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -261,13 +275,21 @@ def run_lock(path: str | Path, on_wait: Callable[[str], None] | None = None, pol
         os.close(fd)
 
 
-def run_one(sweep_dir: str | Path, run: SweepRun, spec, pool, compilation_cache: bool = True) -> dict:
+def run_one(sweep_dir: str | Path, run: SweepRun, spec, pool, compilation_cache: bool = True,
+            environment: dict[str, str | None] | None = None) -> dict:
     """Run, resume or restart `run` of the sweep in `sweep_dir` to its end under its lock (the
-    module docstring): the body of a sweep task. `spec` and `pool` come from `plan`. Returns
-    {"run", "mode" ("fresh", "resume", "restart" or "finished": nothing left to do), "finished",
-    "iteration" (its last checkpoint), "host", "pid"}. Console lines go to the run's log."""
+    module docstring): the body of a sweep task. `spec` and `pool` come from `plan`;
+    `environment` ({name: value, or None to remove it}) is applied before JAX starts (the
+    driver's `driver_threads()`). Returns {"run", "mode" ("fresh", "resume", "restart" or
+    "finished": nothing left to do), "finished", "iteration" (its last checkpoint), "host",
+    "pid"}. Console lines go to the run's log."""
     from vsfl._jax_setup import configure_xla
 
+    for name, value in (environment or {}).items():
+        if value is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = value
     configure_xla(compilation_cache=compilation_cache)  # before this process computes anything
     from rich.console import Console
 

@@ -10,7 +10,8 @@
   by Ray up to `MAX_RETRIES` times when their worker or node dies; the retry resumes the run
   from its checkpoints (`run_one` is idempotent and holds the run's lock). A task that fails
   for a reason of its own (a `UserError`: a diverged run, a damaged checkpoint) is not
-  retried: `run_sweep` goes on with the other runs and reports it.
+  retried: `run_sweep` goes on with the other runs and reports it. Each task runs with the
+  driver's OMP_NUM_THREADS, not the 1 Ray gives a 1-CPU task (`sweep`'s docstring, "Threads").
 * Progress: runs done of the sweep's total (finished runs count as done from the start), with
   the last run that ended.
 """
@@ -24,7 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from vsfl.errors import UserError
-from vsfl.experiments.sweep import PlannedRun, run_one
+from vsfl.experiments.sweep import PlannedRun, driver_threads, run_one
 from vsfl.progress import progress_bar
 
 MAX_RETRIES = 3
@@ -109,7 +110,9 @@ def run_sweep(sweep_dir: str | Path, planned: Sequence[PlannedRun], *, address: 
         if ray.cluster_resources().get("CPU", 0) < cpus_per_task:
             say("note: the cluster has no node with a free CPU yet; the tasks wait for one to join")
         task = ray.remote(num_cpus=cpus_per_task, max_retries=MAX_RETRIES, max_calls=1)(run_one)
-        pending = {task.options(name=p.run.name).remote(str(sweep_dir), p.run, p.spec, p.pool): p for p in todo}
+        environment = driver_threads()  # not Ray's OMP_NUM_THREADS=1: `sweep`'s docstring, "Threads"
+        pending = {task.options(name=p.run.name).remote(str(sweep_dir), p.run, p.spec, p.pool, environment=environment): p
+                   for p in todo}
         with progress_bar("[bold]sweep", unit="runs", field="info", console=console, enabled=progress) as bar:
             bar_task = bar.add_task("sweep", total=len(planned), completed=len(planned) - len(todo), info="")
             while pending:
