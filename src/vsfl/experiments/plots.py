@@ -477,8 +477,11 @@ def plot_pool_learnability(runs: list[RunData], path: Path) -> Path:
     axes[0].set_ylabel("share of the pool's levels")
     axes[0].set_ylim(-0.02, 1.02)
     if online:
+        from matplotlib.ticker import MaxNLocator
+
         axes[1].set_title("pool size (online re-grounding)")
         axes[1].set_ylabel("levels")
+        axes[1].yaxis.set_major_locator(MaxNLocator(integer=True))  # a pool holds whole levels
     for ax in axes:
         ax.set_xlabel("training steps")
         ax.grid(alpha=0.3)
